@@ -246,7 +246,8 @@ def test_temporal_filter_rejects_a_bone_that_turns_too_fast(arms):
         d.depth[c, w] = np.linalg.norm(p_cam)
         return d
 
-    fusion = MultiViewFusion(RIG)
+    true_lengths = MultiViewConfig(rest_bone_lengths=tuple(still["bone_lengths"]))
+    fusion = MultiViewFusion(RIG, true_lengths)
     for t in range(5):
         fusion.step(dets[t], still["T_world_head"][t])
     # Left view only: a 60 degree jump is rejected, the fused wrist stays put.
@@ -258,7 +259,8 @@ def test_temporal_filter_rejects_a_bone_that_turns_too_fast(arms):
     assert not r.rejected[:, w].any()
     # Without the filter the same 60 degree jump drags the fused wrist away (the robust
     # kernel and the other view keep it from going all the way).
-    nofilter = MultiViewFusion(RIG, MultiViewConfig(max_bone_change_deg=180.0))
+    nofilter = MultiViewFusion(RIG, MultiViewConfig(max_bone_change_deg=180.0,
+                                                    rest_bone_lengths=true_lengths.rest_bone_lengths))
     for t in range(5):
         nofilter.step(dets[t], still["T_world_head"][t])
     r = nofilter.step(moved(dets[5], 0, turned(60.0)), still["T_world_head"][5])
@@ -300,7 +302,7 @@ def test_bone_lengths_start_from_the_scaled_model_and_converge(arms):
     lengths[sk.B["l_forearm"]] *= 1.05  # not proportional to the model
     gt = sequence(("arm_raise_side",), seconds=4.0, lengths=lengths)
     dets = simulated_detections(gt, RIG, 0, **NO_NOISE)
-    fusion = MultiViewFusion(RIG)
+    fusion = MultiViewFusion(RIG, MultiViewConfig(length_prior=False))  # the paper's rule
     assert np.allclose(fusion.bone_lengths, sk.DEFAULT_BONE_LENGTHS)
     r = fusion.step(dets[0], gt["T_world_head"][0])
     assert r.lengths_initialised  # the detected spine fixed the scale: 1.1
@@ -314,6 +316,31 @@ def test_bone_lengths_start_from_the_scaled_model_and_converge(arms):
     log.info("l_forearm length: start error %.1f mm, after %d frames %.1f mm", err0 * 1e3,
              len(dets), err * 1e3)
     assert err < 0.25 * err0
+
+
+def test_bone_length_prior_fills_the_legs_from_the_measured_bones():
+    """A random anny body whose legs no camera sees: with the prior the legs follow the
+    measured torso and arms; the paper's scaled model misses them."""
+    from egovip.body import BodyModel, Shape
+
+    model = BodyModel.load()
+    true = model.rest(Shape(gender=0.2, age=0.7, weight=0.15, height=0.8)).bone_lengths
+    gt = sequence(("arm_raise_side",), seconds=3.0, lengths=true)
+    dets = simulated_detections(gt, RIG, 0, **NO_NOISE)
+    legs = [sk.B[b] for b in ("l_thigh", "r_thigh", "l_lower_leg", "r_lower_leg")]
+    leg_joints = [sk.J[j] for j in sk.LEG_JOINTS]
+    errs = {}
+    for name, cfg in (("prior", MultiViewConfig()), ("paper", MultiViewConfig(length_prior=False))):
+        fusion = MultiViewFusion(RIG, cfg)
+        for t in range(len(dets)):
+            d = dets[t]
+            d.visible[:, leg_joints] = False  # the cameras never see the legs
+            r = fusion.step(d, gt["T_world_head"][t])
+        assert fusion._s.length_count[legs].max() == 0
+        errs[name] = np.abs(r.bone_lengths[legs] - true[legs]).mean()
+    log.info("unseen leg lengths: prior %.1f mm, scaled model %.1f mm", errs["prior"] * 1e3,
+             errs["paper"] * 1e3)
+    assert errs["prior"] < 0.5 * errs["paper"] and errs["prior"] < 0.012
 
 
 def test_multiview_rejects_bad_input(arms):

@@ -21,7 +21,13 @@ from egovip import skeleton as sk
 from egovip.errors import InputError
 from egovip.rig.headset import canonical_standing_joints, canonical_T_world_head, default_rig
 from egovip.vision import dsnt as D
-from egovip.vision.data import AugmentConfig, DetectorDataset, EpochSampler, rotation_about
+from egovip.vision.data import (
+    AugmentConfig,
+    DetectorDataset,
+    EpochSampler,
+    leg_oversampling_weights,
+    rotation_about,
+)
 from egovip.vision.detector import (
     Detections,
     Detector,
@@ -287,6 +293,44 @@ def test_sampler_shards_and_resumes():
     assert sorted(list(whole[0]) + list(whole[1])) == list(range(10))
     a.set_epoch(4)
     assert list(a) != sa
+
+
+def test_weighted_sampler_draws_in_proportion_and_resumes():
+    code = np.full((1000, sk.K), 1, dtype=np.int8)
+    code[:200, sk.J["l_knee"]] = 0  # 20 % of the images show a leg joint
+    w = leg_oversampling_weights(code, 4.0)
+    assert w[:200].tolist() == [4.0] * 200 and w[200:].tolist() == [1.0] * 800
+    s = EpochSampler(1000, batch_size=10, seed=3, weights=w)
+    draws = []
+    for epoch in range(20):
+        s.set_epoch(epoch)
+        draws += list(s)
+    frac = np.mean(np.asarray(draws) < 200)
+    assert abs(frac - 0.5) < 0.02  # 200 x 4 / (200 x 4 + 800)
+    s.set_epoch(7)
+    whole = list(s)
+    s.set_epoch(7, start_batch=5)
+    assert list(s) == whole[50:]  # a resumed epoch continues the same draws
+    with pytest.raises(InputError):
+        EpochSampler(3, 1, weights=np.array([1.0, -1.0, 1.0]))
+    with pytest.raises(InputError):
+        TrainConfig(data="d", out="o", leg_oversample=0.5)
+    with pytest.raises(InputError):
+        TrainConfig(data="d", out="o", precision="fp16")
+
+
+def test_bf16_training_lowers_the_loss_and_exports_float32(dataset, tmp_path):
+    """--precision bf16: autocast forward, channels-last; the weights stay float32."""
+    r = train_detector(tiny_config(dataset, tmp_path / "bf16", precision="bf16",
+                                   leg_oversample=2.0))
+    rows = [json.loads(x) for x in (tmp_path / "bf16" / "log.jsonl").read_text().splitlines()]
+    torch.manual_seed(0)
+    before = _full_set_loss(StackedHourglass3D(DetectorConfig(**TINY)), dataset)
+    ckpt = load_checkpoint(r.last_checkpoint)
+    assert all(v.dtype == torch.float32 for v in ckpt["model"].values() if v.is_floating_point())
+    after = _full_set_loss(model_from_checkpoint(ckpt), dataset)
+    assert len([x for x in rows if x["kind"] == "train"]) == 10
+    assert after["loss"] < 0.9 * before["loss"]
 
 
 # -- training, resume, export ---------------------------------------------------------------

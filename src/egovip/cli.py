@@ -125,6 +125,7 @@ def _cmd_train_detector(args: argparse.Namespace) -> int:
         data=args.data, out=args.out, preset=args.preset, variant=args.variant,
         input_size=args.input_size, epochs=args.epochs, max_minutes=args.max_minutes,
         max_steps=args.max_steps, batch=args.batch, lr=args.lr, seed=args.seed,
+        leg_oversample=args.leg_oversample, precision=args.precision,
         threads=args.threads, workers=args.workers, device=args.device,
         checkpoint_every=args.checkpoint_every, val_every=args.val_every,
         val_split=args.val_split, resume=args.resume,
@@ -304,6 +305,23 @@ def _cmd_train_dip(args: argparse.Namespace) -> int:
     return int(cli_train_dip(args) or 0)
 
 
+def _cmd_train_bone_prior(args: argparse.Namespace) -> int:
+    import time
+
+    from egovip.body import BodyModel
+    from egovip.errors import InputError
+    from egovip.fusion.bone_prior import fit_bone_length_prior
+
+    if args.bodies < 2:
+        raise InputError("--bodies", f"must be at least 2, got {args.bodies}")
+    t0 = time.monotonic()
+    prior = fit_bone_length_prior(BodyModel.load(), args.bodies, args.seed)
+    out = prior.save(args.out)
+    sys.stdout.write(f"wrote {out} ({args.bodies} bodies, seed {args.seed}, "
+                     f"{time.monotonic() - t0:.0f} s)\n")
+    return 0
+
+
 # ----------------------------------------------------------------------------- demo, bench
 def _cmd_demo(args: argparse.Namespace) -> int:
     from egovip.demo import run_demo
@@ -456,6 +474,13 @@ def build_parser() -> argparse.ArgumentParser:
     tdp.add_argument("--threads", type=int, default=1, help="torch threads (1 on a shared CPU)")
     tdp.set_defaults(func=_cmd_train_dip)
 
+    tbp = trsub.add_parser("bone-prior", help="the body-model prior over bone lengths (random "
+                           "anny bodies; used by the multi-view step)")
+    tbp.add_argument("--out", required=True, metavar="FILE.json")
+    tbp.add_argument("--bodies", type=int, default=2000)
+    tbp.add_argument("--seed", type=int, default=0)
+    tbp.set_defaults(func=_cmd_train_bone_prior)
+
     td = trsub.add_parser("detector", help="train the joint detector (paper 4.2)")
     td.add_argument("--data", required=True, metavar="DIR", help="a folder from egovip dataset")
     td.add_argument("--out", required=True, metavar="DIR", help="run folder (checkpoints, logs)")
@@ -468,9 +493,13 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--batch", type=int, default=16)
     td.add_argument("--lr", type=float, default=2e-3)
     td.add_argument("--seed", type=int, default=0)
+    td.add_argument("--leg-oversample", type=float, default=1.0, metavar="F",
+                    help="draw images with a visible knee or ankle F times as often (1: uniform)")
     td.add_argument("--threads", type=int, default=None)
     td.add_argument("--workers", type=int, default=1)
     td.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    td.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                    help="bf16: autocast forward pass, channels-last (fast on AMX CPUs)")
     td.add_argument("--checkpoint-every", type=int, default=500, metavar="STEPS")
     td.add_argument("--val-every", type=int, default=0, metavar="STEPS", help="0: each epoch end")
     td.add_argument("--val-split", default="val")

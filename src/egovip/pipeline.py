@@ -124,6 +124,11 @@ class ReconstructorConfig:
     imu_calib: ImuCalibConfig = field(default_factory=ImuCalibConfig)
     body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
     floor: FloorConfig = field(default_factory=FloorConfig)
+    infer_hidden_middle: bool = True
+    """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
+    ``tip - l_lower d(R_lower)`` from the lower bone's IMU rotation, so the upper bone has a
+    visual direction (orientation network input, eq. 14) although the cameras never saw its
+    tip (egovip addition; docs/pipeline.md). ``ours`` and ``ours8`` only."""
     fit_shape: bool = True
     """Fit the body shape (eq. 4) over the sequence at the end of ``run`` (needs anny)."""
     pose_params: bool = True
@@ -288,6 +293,27 @@ def frame_from_capture(capture, i: int, detection=None, with_images: bool = True
                  detection=detection)
 
 
+#: Per lower limb bone (LOWER_LIMB_IDX order): the upper bone's base, the middle joint, the
+#: tip, and the lower bone's index in skeleton.BONES (its length).
+_CHAINS = [(int(sk.LIMB_BONE_BASE[u]), int(sk.LIMB_BONE_BASE[b]), int(sk.LIMB_BONE_TIP[b]),
+            int(sk.LIMB_BONE_IDX[b])) for u, b in zip(UPPER_LIMB_IDX, LOWER_LIMB_IDX)]
+
+
+def infer_hidden_middle_joints(joints: np.ndarray, valid: np.ndarray, R_lower: np.ndarray,
+                               lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joints and validity with each unseen elbow / knee whose shoulder / hip and wrist /
+    ankle were seen placed at ``tip - l_lower R_lower[:, 1]`` (``R_lower``: (4, 3, 3) world
+    rotations of the forearms and lower legs in LOWER_BONES order); returns copies."""
+    J = np.array(joints, dtype=float)
+    ok = np.array(valid, dtype=bool)
+    for k, (base, mid, tip, b) in enumerate(_CHAINS):
+        R = R_lower[k]
+        if valid[base] and valid[tip] and not valid[mid] and np.all(np.isfinite(R)):
+            J[mid] = J[tip] - lengths[b] * R[:, 1]
+            ok[mid] = True
+    return J, ok
+
+
 _LEGS = [(sk.J[f"{s}_hip"], sk.B[f"{s}_thigh"], sk.B[f"{s}_lower_leg"],
           sk.LIMB_BONES.index(f"{s}_thigh"), sk.LIMB_BONES.index(f"{s}_lower_leg")) for s in "lr"]
 
@@ -447,6 +473,7 @@ class Reconstructor:
         upper = None
         conf = np.where(visible, det.conf, 0.0).max(0)
         J = mv.joints_world
+        fit_valid = mv.valid
         torso = [sk.J[n] for n in sk.TORSO_JOINTS]
         if np.all(mv.valid[torso]):
             self._R_root = sk.root_rotation(J)
@@ -467,6 +494,9 @@ class Reconstructor:
             n_low = len(LOWER_SITES)
             bone_rot[LOWER_LIMB_IDX] = imu_res.R_world_bone[:n_low]
             bone_given[LOWER_LIMB_IDX] = True
+            if self.config.infer_hidden_middle:
+                J, fit_valid = infer_hidden_middle_joints(J, fit_valid, bone_rot[LOWER_LIMB_IDX],
+                                                          mv.bone_lengths)
             timings["imu_calib"] = (time.perf_counter() - t2) * 1e3
             if self.method == "ours8":
                 bone_rot[UPPER_LIMB_IDX] = imu_res.R_world_bone[n_low:]
@@ -476,7 +506,7 @@ class Reconstructor:
                 acc = acc_used[:n_low]
                 R_world_sensor = imu_res.R_W[:n_low] @ quat_wxyz_to_matrix(q[:n_low])
                 a_world = np.einsum("sij,sj->si", R_world_sensor, acc) + GRAVITY_WORLD
-                seen = mv.valid[UPPER_TIP] & mv.valid[UPPER_BASE]
+                seen = fit_valid[UPPER_TIP] & fit_valid[UPPER_BASE]
                 d_up = normalize(np.where(seen[:, None], J[UPPER_TIP] - J[UPPER_BASE], 1.0))
                 x = self.features.step(imu_res.R_world_bone[:n_low], a_world, self._R_root,
                                        d_up, seen)
@@ -488,8 +518,9 @@ class Reconstructor:
         lengths = mv.bone_lengths
         if bone_given.any():
             lengths = self.legs.step(J, mv.valid, bone_rot, bone_given, lengths)
-        state = self.body.step(J, mv.valid, bone_rot if bone_given.any() else None,
+        state = self.body.step(J, fit_valid, bone_rot if bone_given.any() else None,
                                bone_given if bone_given.any() else None, lengths)
+        state.observed = state.observed & mv.valid  # an inferred elbow / knee was not seen
         timings["body_fit"] = (time.perf_counter() - t4) * 1e3
         self._state = state
         latency = (time.perf_counter() - t0) * 1e3

@@ -52,7 +52,9 @@ into one 3D position per joint in the headset frame, then in the world with ``T_
 3. **Bone lengths** (4.3): initialised from a body model's rest lengths scaled by the ratio
    of the detected spine length to the model's, then the running mean of new measurements
    (raw detections against the fused parent, gated to ``length_gate`` of the current value;
-   the mean's count is capped at ``length_window``, so it forgets slowly).
+   the mean's count is capped at ``length_window``, so it forgets slowly). egovip addition
+   (``length_prior``): a bone with fewer than ``length_prior_count`` measurements takes the
+   body-model prior's conditional mean given the measured bones (``fusion.bone_prior``).
 4. Joints that no view detected are not estimated (``valid`` False, NaN): the body fit fills
    them by forward kinematics (4.6) and feeds the full set back as the next frame's
    ``X_{t-1}`` (``step(..., prev_joints_world=...)``).
@@ -83,6 +85,7 @@ log = logging.getLogger(__name__)
 PARENT = np.array([sk.BONE_BASE[list(sk.BONE_TIP).index(j)] for j in range(sk.K)])
 #: The bone (``skeleton.BONES`` index) ending at each of the 13 joints.
 BONE_OF_JOINT = np.array([list(sk.BONE_TIP).index(j) for j in range(sk.K)])
+_SPINE = sk.B["spine"]
 #: Solve order: three levels, parents before children.
 LEVELS: tuple[tuple[str, ...], ...] = (
     ("neck", "l_shoulder", "r_shoulder", "l_hip", "r_hip"),
@@ -392,6 +395,18 @@ class MultiViewConfig:
     rest_bone_lengths: tuple[float, ...] | None = None
     """The body model's rest bone lengths (16,) (``skeleton.BONES``); None: anny's default
     body (``skeleton.DEFAULT_BONE_LENGTHS``)."""
+    length_prior: bool = True
+    """Bones measured fewer than ``length_prior_count`` times take the body-model prior's
+    conditional mean given the measured ones (``fusion.bone_prior``; egovip addition): the
+    legs, which the cameras rarely measure, follow the torso's and arms' proportions instead
+    of one scale of the default body. False, or ``rest_bone_lengths`` given (a known body):
+    the paper's scaled rest lengths."""
+    length_prior_file: str | None = None
+    """The prior's JSON (None: the shipped ``weights/bone_prior.json``)."""
+    length_prior_count: int = 20
+    """Measurements after which a bone counts as known to the prior's conditional mean of
+    the unmeasured bones. A bone measured at least once keeps its running mean, which
+    starts from the prior's value (counted once, as the paper's rest length is)."""
     length_gate: float = 0.3
     """Bone length measurements further than this fraction from the current value are
     ignored."""
@@ -572,8 +587,15 @@ class MultiViewFusion:
         self.cams = CameraBatch(cams)
         self._w = self.config.weights()
         rest = self.config.rest_bone_lengths
-        self.rest_bone_lengths = np.asarray(sk.DEFAULT_BONE_LENGTHS if rest is None else rest,
-                                            dtype=float)
+        self.prior = None
+        if self.config.length_prior and rest is None:  # given rest lengths: a known body
+            from egovip.fusion.bone_prior import BoneLengthPrior, default_bone_prior_path
+
+            self.prior = BoneLengthPrior.from_file(self.config.length_prior_file
+                                                   or default_bone_prior_path())
+        if rest is None:
+            rest = sk.DEFAULT_BONE_LENGTHS if self.prior is None else self.prior.mean_lengths
+        self.rest_bone_lengths = np.asarray(rest, dtype=float)
         self._cos_max = np.cos(np.radians(self.config.max_bone_change_deg))
         self.reset()
 
@@ -585,7 +607,17 @@ class MultiViewFusion:
     def bone_lengths(self) -> np.ndarray:
         """(16,) current bone length estimates (the scaled rest lengths before any
         measurement; the unscaled rest lengths before the first torso detection)."""
-        return (self.rest_bone_lengths if self._s.lengths is None else self._s.lengths).copy()
+        s = self._s
+        if s.lengths is None:
+            return self.rest_bone_lengths.copy()
+        if self.prior is None:
+            return s.lengths.copy()
+        known = s.length_count >= max(self.config.length_prior_count, 1)
+        known[_SPINE] = True  # set by the detected spine at initialisation
+        cond = self.prior.conditional(s.lengths, known)
+        # A bone measured at least once: its running mean, which started from the prior's
+        # value (the prior counts once, as the paper's rest length does).
+        return np.where(s.length_count > 0, s.lengths, cond)
 
     # -- pieces ---------------------------------------------------------------------------
     def _init_lengths(self, det: DetectionFrame, use: np.ndarray) -> None:
@@ -601,6 +633,10 @@ class MultiViewFusion:
                         model, scale)
             return
         self._s.lengths = self.rest_bone_lengths * scale
+        if self.prior is not None:  # the other bones from the prior given the spine
+            known = np.zeros(len(sk.BONES), bool)
+            known[_SPINE] = True
+            self._s.lengths = self.prior.conditional(self._s.lengths, known)
         log.debug("bone lengths initialised, scale %.3f", scale)
 
     def _update_lengths(self, X: np.ndarray, p_raw: np.ndarray) -> None:
@@ -609,10 +645,14 @@ class MultiViewFusion:
         s = self._s
         X_ext = np.vstack([X, X[_HIPS].mean(0, keepdims=True)])  # + the root
         meas = np.linalg.norm(p_raw - X_ext[PARENT], axis=-1)  # (13,), NaN where unknown
-        cur = s.lengths[BONE_OF_JOINT]
+        current = self.bone_lengths
+        cur = current[BONE_OF_JOINT]
         with np.errstate(invalid="ignore"):
             ok = np.abs(meas - cur) <= self.config.length_gate * cur
         b = BONE_OF_JOINT[ok]
+        if self.prior is not None:  # a first measurement starts from the prior's value
+            first = b[s.length_count[b] == 0]
+            s.lengths[first] = current[first]
         n = np.minimum(s.length_count[b] + 1.0, float(self.config.length_window))
         s.lengths[b] += (meas[ok] - s.lengths[b]) / (n + 1.0)  # the rest value counts once
         s.length_count[b] = n

@@ -110,7 +110,8 @@ def photometric(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -
     if cfg.blur_sigma > 0 and rng.uniform() < cfg.blur_prob:
         x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.3, cfg.blur_sigma))
     if cfg.noise_std > 0:
-        x = x + rng.normal(0.0, rng.uniform(0, cfg.noise_std), size=x.shape).astype(np.float32)
+        x = x + rng.standard_normal(x.shape, dtype=np.float32) * np.float32(
+            rng.uniform(0, cfg.noise_std))
     return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
@@ -248,24 +249,45 @@ class DetectorDataset(Dataset):
         }
 
 
+def leg_oversampling_weights(code: np.ndarray, factor: float) -> np.ndarray:
+    """Per-image sampling weights: ``factor`` for images where a knee or ankle is visible, 1
+    for the others. In the Bandai training set a leg joint is visible in 22 % of the images
+    and each leg joint in only 5-10 %: with uniform sampling the network learns to call the
+    legs invisible always (held-out recall 0 after one epoch), so they are drawn more often."""
+    legs = [sk.J[j] for j in sk.LEG_JOINTS]
+    has_leg = (np.asarray(code)[:, legs] == 0).any(axis=1)
+    return np.where(has_leg, float(factor), 1.0)
+
+
 class EpochSampler(Sampler[int]):
     """Indices of one epoch: a permutation seeded by (seed, epoch) (or 0..n-1 without
-    shuffling), sharded over ``world`` ranks as ``DistributedSampler`` does (padded to a
+    shuffling; or, with per-sample ``weights``, n draws with replacement in proportion to
+    them), sharded over ``world`` ranks as ``DistributedSampler`` does (padded to a
     multiple of ``world`` by wrapping around, rank r takes every world-th index from r), and
     starting at batch ``start_batch`` of this rank's shard, so a resumed run continues
     exactly where it stopped."""
 
     def __init__(self, n: int, batch_size: int, seed: int = 0, shuffle: bool = True,
-                 rank: int = 0, world: int = 1, drop_last: bool = True):
+                 rank: int = 0, world: int = 1, drop_last: bool = True,
+                 weights: np.ndarray | None = None):
         self.n, self.batch_size, self.seed, self.shuffle = n, batch_size, seed, shuffle
         self.rank, self.world, self.drop_last = rank, world, drop_last
         self.epoch, self.start_batch = 0, 0
+        self.p = None
+        if weights is not None:
+            w = np.asarray(weights, dtype=float)
+            if w.shape != (n,) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
+                raise InputError("sampler weights", f"need {n} finite non-negative weights "
+                                 f"with a positive sum, got shape {w.shape}")
+            self.p = w / w.sum()
 
     def set_epoch(self, epoch: int, start_batch: int = 0) -> None:
         self.epoch, self.start_batch = int(epoch), int(start_batch)
 
     def shard(self) -> np.ndarray:
-        if self.shuffle:
+        if self.p is not None:  # weighted: n draws with replacement, seeded like the shuffle
+            order = np.random.default_rng([self.seed, self.epoch]).choice(self.n, self.n, p=self.p)
+        elif self.shuffle:
             order = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
         else:
             order = np.arange(self.n)

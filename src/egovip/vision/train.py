@@ -32,10 +32,12 @@ import numpy as np
 import torch
 
 from egovip.errors import InputError
-from egovip.vision.data import AugmentConfig, DetectorDataset, EpochSampler, make_loader
+from egovip.vision.data import (AugmentConfig, DetectorDataset, EpochSampler,
+                                leg_oversampling_weights, make_loader)
 from egovip.vision.dsnt import CONF_THRESHOLD, decode, normalised_to_pixels
 from egovip.vision.losses import VARIANTS, LossConfig, detector_loss
-from egovip.vision.network import DetectorConfig, StackedHourglass3D, count_parameters, preset
+from egovip.vision.network import (DetectorConfig, StackedHourglass3D, StageOutput,
+                                   count_parameters, preset)
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +67,9 @@ class TrainConfig:
     """Stop (and save last.pt) after this many steps in total; the learning-rate schedule then
     spans ``min(max_steps, epochs x batches per epoch)`` steps, so a step-limited run anneals."""
     batch: int = 16
+    leg_oversample: float = 1.0
+    """Images with a visible knee or ankle are drawn this many times as often (1: uniform
+    shuffling; see ``egovip.vision.data.leg_oversampling_weights``)."""
     lr: float = 2e-3
     schedule: str = "cosine"
     """'cosine' (to ``min_lr_fraction``) or 'step' (x0.1 at 60 % and 85 % of the steps)."""
@@ -75,6 +80,10 @@ class TrainConfig:
     """torch.set_num_threads (None: torch's default)."""
     workers: int = 1
     """DataLoader worker processes."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16': the forward pass under ``torch.autocast`` in bfloat16 (weights,
+    optimizer and loss stay float32), with channels-last tensors. On this machine's CPU (AVX-512
+    with AMX) a ``fast`` step of batch 16 takes 0.54 s instead of 0.95 s."""
     device: str = "auto"
     """'auto' (cuda if available), 'cpu', 'cuda', 'cuda:1', ..."""
     checkpoint_every: int = 500
@@ -93,6 +102,10 @@ class TrainConfig:
             raise InputError("--variant", f"must be one of {VARIANTS}, got {self.variant!r}")
         if self.schedule not in ("cosine", "step"):
             raise InputError("--schedule", f"must be cosine or step, got {self.schedule!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise InputError("--precision", f"must be fp32 or bf16, got {self.precision!r}")
+        if not self.leg_oversample >= 1.0:
+            raise InputError("--leg-oversample", f"must be at least 1, got {self.leg_oversample}")
         for key in ("epochs", "batch"):
             if getattr(self, key) < 1:
                 raise InputError(f"--{key}", f"must be at least 1, got {getattr(self, key)}")
@@ -301,9 +314,13 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
 
     torch.manual_seed(cfg.seed)
     model = StackedHourglass3D(net_cfg).to(device)
+    memory_format = torch.channels_last if cfg.precision == "bf16" else torch.contiguous_format
+    model = model.to(memory_format=memory_format)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    weights = (leg_oversampling_weights(train_set.labels["code"], cfg.leg_oversample)
+               if cfg.leg_oversample != 1.0 else None)
     sampler = EpochSampler(len(train_set), cfg.batch, cfg.seed, True, dist_info.rank,
-                           dist_info.world)
+                           dist_info.world, weights=weights)
     per_epoch = sampler.batches_per_epoch()
     total_steps = per_epoch * cfg.epochs
     if cfg.max_steps is not None:
@@ -379,8 +396,12 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
             lr = learning_rate(step, total_steps, cfg)
             for g in optimizer.param_groups:
                 g["lr"] = lr
-            image = batch["image"].to(device, non_blocking=True)
-            outs = train_model(image)
+            image = batch["image"].to(device, non_blocking=True).contiguous(
+                memory_format=memory_format)
+            with torch.autocast(device.type, dtype=torch.bfloat16,
+                                enabled=cfg.precision == "bf16"):
+                outs = train_model(image)
+            outs = [StageOutput(o.heatmaps.float(), o.inv_depth.float()) for o in outs]
             terms = detector_loss(outs, batch["p"].to(device), batch["inv_depth"].to(device),
                                   batch["code"].to(device), cfg.loss)
             optimizer.zero_grad(set_to_none=True)
