@@ -240,3 +240,26 @@ def test_leg_lengths_from_the_floor_recover_a_wrong_scale(cap8):
     off = LegLengthFromFloor(FloorConfig(floor_z=None))
     assert np.array_equal(off.step(gt["joints"][0], np.ones(sk.K, bool), gt["bone_rot"][0],
                                    np.ones(8, bool), wrong), wrong)
+
+
+def test_hidden_elbow_and_knee_follow_the_seen_tip_and_the_lower_bone(cap8):
+    """A seen wrist / ankle and the true forearm / lower-leg rotation place the unseen elbow
+    / knee exactly; a joint that was seen, or a chain whose tip was not, is left alone."""
+    from egovip.fusion.orient_data import LOWER_LIMB_IDX
+    from egovip.pipeline import infer_hidden_middle_joints
+
+    gt = cap8.groundtruth
+    t = 10
+    J_true = gt["joints"][t]
+    R_low = gt["bone_rot"][t][LOWER_LIMB_IDX]
+    lengths = gt["bone_lengths"]
+    valid = np.ones(sk.K, bool)
+    hidden = [sk.J["l_elbow"], sk.J["r_knee"]]
+    valid[hidden] = False
+    valid[sk.J["r_wrist"]] = valid[sk.J["r_elbow"]] = False  # no tip: stays unseen
+    J_in = np.where(valid[:, None], J_true, np.nan)
+    J, ok = infer_hidden_middle_joints(J_in, valid, R_low, lengths)
+    np.testing.assert_allclose(J[hidden], J_true[hidden], atol=1e-9)
+    assert ok[hidden].all() and not ok[sk.J["r_elbow"]] and np.isnan(J[sk.J["r_elbow"]]).all()
+    np.testing.assert_array_equal(J[valid], J_in[valid])
+    assert not np.shares_memory(J, J_in)

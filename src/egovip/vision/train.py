@@ -32,12 +32,16 @@ import numpy as np
 import torch
 
 from egovip.errors import InputError
-from egovip.vision.data import (AugmentConfig, DetectorDataset, EpochSampler,
-                                leg_oversampling_weights, make_loader)
+from egovip.vision.data import (
+    AugmentConfig,
+    DetectorDataset,
+    EpochSampler,
+    leg_oversampling_weights,
+    make_loader,
+)
 from egovip.vision.dsnt import CONF_THRESHOLD, decode, normalised_to_pixels
 from egovip.vision.losses import VARIANTS, LossConfig, detector_loss
-from egovip.vision.network import (DetectorConfig, StackedHourglass3D, StageOutput,
-                                   count_parameters, preset)
+from egovip.vision.network import DetectorConfig, StackedHourglass3D, StageOutput, count_parameters, preset
 
 log = logging.getLogger(__name__)
 

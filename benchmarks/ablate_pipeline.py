@@ -1,0 +1,131 @@
+"""Where the error of ``ours`` comes from: ablations and oracles on an ``egovip compare`` folder.
+
+Runs ``ours`` (or ``--method ours8``) on every capture of the folder with its cached network
+detections (``results/<clip>/det_fast.npz``) or with detections made from the ground truth,
+once per variant, and prints table 2's position and orientation means::
+
+    .venv/bin/python benchmarks/ablate_pipeline.py build/compare \\
+        --variants base,no-prior,no-floor,no-infer,oracle-rw,oracle-upper
+
+Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
+
+* ``base``: the shipped configuration.
+* ``no-prior``: bone lengths by the paper's rule (``MultiViewConfig.length_prior=False``).
+* ``no-floor``: no leg lengths from the floor (``FloorConfig.floor_z=None``).
+* ``no-infer``: no elbow / knee placed from a seen wrist / ankle (``infer_hidden_middle``).
+* ``oracle-rw``: the IMU offsets ``R^W`` replaced by the truth (perfect calibration, 4.4).
+* ``oracle-upper``: the orientation network's upper bones replaced by the truth (4.5).
+
+``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from egovip import capture as capture_io
+from egovip.evaluate import frame_errors, summarize
+from egovip.fusion.imu_calib import ImuCalibration
+from egovip.fusion.multiview import MultiViewConfig
+from egovip.fusion.orient_data import UPPER_LIMB_IDX
+from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig
+from egovip.vision.detector import (
+    GroundTruthDetector,
+    GroundTruthNoise,
+    detect_capture,
+    load_detections,
+)
+
+KNOWN = {"base", "no-prior", "no-floor", "no-infer", "oracle-rw", "oracle-upper"}
+
+
+class _TrueOffsets(ImuCalibration):
+    """The calibration with its offsets replaced by the truth (the samples still flow)."""
+
+    true_R_W: np.ndarray
+
+    @property
+    def R_W(self) -> np.ndarray:
+        return self.true_R_W
+
+
+class _TrueUpperBones:
+    """Stands in for the orientation network: the true upper bones of frame i."""
+
+    def __init__(self, net, bone_rot: np.ndarray) -> None:
+        self.net, self.bone_rot, self.i = net, bone_rot, 0
+
+    def reset(self) -> None:
+        self.net.reset()
+        self.i = 0
+
+    def step(self, x, R_root):
+        self.net.step(x, R_root)
+        out = self.bone_rot[self.i][UPPER_LIMB_IDX]
+        self.i += 1
+        return out
+
+
+def run_variant(folder: Path, variant: str, method: str, detections: str) -> dict:
+    parts = set(variant.split("+"))
+    unknown = parts - KNOWN
+    if unknown:
+        raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
+    cfg = ReconstructorConfig(
+        method=method, fit_shape=False, pose_params=False,
+        infer_hidden_middle="no-infer" not in parts,
+        multiview=MultiViewConfig(length_prior="no-prior" not in parts),
+        floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig())
+    errs = []
+    for clip in sorted((folder / "captures").iterdir()):
+        cap = capture_io.load(clip)
+        gt = cap.groundtruth
+        if detections == "gt":
+            noise = GroundTruthNoise(px_sigma=2.0, depth_sigma_m=0.02, seed=1)
+            det = detect_capture(cap, GroundTruthDetector(noise), progress=False)
+        else:
+            det = load_detections(folder / "results" / clip.name / f"{detections}.npz")
+        rec = Reconstructor(cap.rig, cfg, fps=cap.fps)
+        if "oracle-rw" in parts:
+            rec.calib.__class__ = _TrueOffsets
+            rec.calib.true_R_W = np.asarray(gt["imu_offsets"])[rec._imu_idx]
+        if "oracle-upper" in parts and method == "ours":
+            rec._orient = _TrueUpperBones(rec._orient, np.asarray(gt["bone_rot"]))
+        errs.append(frame_errors(gt, rec.run(cap, detections=det, progress=False)))
+    s = summarize(errs, variant)
+    return {k: {c: round(s[k][c]["mean"], 2) for c in ("total", "visible", "occluded", "outside")}
+            for k in ("position_cm", "orientation_deg")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("compare_dir", type=Path)
+    ap.add_argument("--variants", default="base,no-prior,no-floor,no-infer")
+    ap.add_argument("--method", choices=["ours", "ours8"], default="ours")
+    ap.add_argument("--detections", default="det_fast",
+                    help="'gt', or the name of the cached detections in results/<clip>/")
+    ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    args = ap.parse_args(argv)
+    out = {}
+    sys.stdout.write("| variant | position cm (tot / vis / occ / out) | orientation deg |\n"
+                     "|---|---|---|\n")
+    for v in args.variants.split(","):
+        r = run_variant(args.compare_dir, v, args.method, args.detections)
+        out[v] = r
+        p, o = r["position_cm"], r["orientation_deg"]
+        sys.stdout.write(f"| {v} | {' / '.join(f'{p[c]:.2f}' for c in p)} | "
+                         f"{' / '.join(f'{o[c]:.2f}' for c in o)} |\n")
+        sys.stdout.flush()
+    if args.json:
+        args.json.write_text(json.dumps(dict(method=args.method, detections=args.detections,
+                                             results=out), indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
