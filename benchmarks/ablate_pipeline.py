@@ -5,14 +5,14 @@ detections (``results/<clip>/det_fast.npz``) or with detections made from the gr
 once per variant, and prints table 2's position and orientation means::
 
     .venv/bin/python benchmarks/ablate_pipeline.py build/compare \\
-        --variants base,no-prior,no-floor,no-infer,oracle-rw,oracle-upper
+        --variants base,no-prior,no-floor,infer,oracle-rw,oracle-upper
 
 Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 
 * ``base``: the shipped configuration.
 * ``no-prior``: bone lengths by the paper's rule (``MultiViewConfig.length_prior=False``).
 * ``no-floor``: no leg lengths from the floor (``FloorConfig.floor_z=None``).
-* ``no-infer``: no elbow / knee placed from a seen wrist / ankle (``infer_hidden_middle``).
+* ``infer``: elbows / knees placed from a seen wrist / ankle (``infer_hidden_middle``).
 * ``oracle-rw``: the IMU offsets ``R^W`` replaced by the truth (perfect calibration, 4.4).
 * ``oracle-upper``: the orientation network's upper bones replaced by the truth (4.5).
 
@@ -41,7 +41,7 @@ from egovip.vision.detector import (
     load_detections,
 )
 
-KNOWN = {"base", "no-prior", "no-floor", "no-infer", "oracle-rw", "oracle-upper"}
+KNOWN = {"base", "no-prior", "no-floor", "infer", "oracle-rw", "oracle-upper"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -78,7 +78,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
     cfg = ReconstructorConfig(
         method=method, fit_shape=False, pose_params=False,
-        infer_hidden_middle="no-infer" not in parts,
+        infer_hidden_middle="infer" in parts,
         multiview=MultiViewConfig(length_prior="no-prior" not in parts),
         floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig())
     errs = []
@@ -105,7 +105,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("compare_dir", type=Path)
-    ap.add_argument("--variants", default="base,no-prior,no-floor,no-infer")
+    ap.add_argument("--variants", default="base,no-prior,no-floor,infer")
     ap.add_argument("--method", choices=["ours", "ours8"], default="ours")
     ap.add_argument("--detections", default="det_fast",
                     help="'gt', or the name of the cached detections in results/<clip>/")

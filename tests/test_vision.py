@@ -546,3 +546,25 @@ def test_ground_truth_detector_and_scores(tmp_path):
     assert np.abs(back.p_head - noisy.p_head).max() < 1e-5
     with pytest.raises(InputError, match="frames"):
         evaluate_detections(cap, Detections.stack([noisy.frame(0)], "x"))
+
+
+def test_model_card_command_parses_back_to_the_run_config():
+    """The card's command, read by the CLI, gives the run's training settings."""
+    import shlex
+
+    from egovip.cli import build_parser
+    from egovip.vision.export import model_card_markdown
+
+    cfg = TrainConfig(data="build/ds", out="build/run", epochs=3, max_steps=7000,
+                      max_minutes=88.0, threads=2, lr=1e-3, leg_oversample=3.0,
+                      precision="bf16", seed=5)
+    card = {"name": "m", "variant": "ours", "detector": DetectorConfig().to_dict(),
+            "input": {"normalisation": "x"}, "outputs": ["px"], "conf_threshold": 0.05,
+            "onnx_max_abs_diff": 0.0, "data_license": "-",
+            "training": {"config": cfg.to_dict(), "step": 1, "epoch": 0}}
+    md = model_card_markdown(card)
+    line = next(x for x in md.splitlines() if x.startswith("egovip train detector"))
+    args = build_parser().parse_args(shlex.split(line)[1:])
+    for key in ("data", "out", "preset", "variant", "epochs", "max_steps", "max_minutes",
+                "batch", "lr", "leg_oversample", "precision", "threads", "workers", "seed"):
+        assert getattr(args, key) == getattr(cfg, key), key

@@ -124,11 +124,13 @@ class ReconstructorConfig:
     imu_calib: ImuCalibConfig = field(default_factory=ImuCalibConfig)
     body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
     floor: FloorConfig = field(default_factory=FloorConfig)
-    infer_hidden_middle: bool = True
+    infer_hidden_middle: bool = False
     """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
     ``tip - l_lower d(R_lower)`` from the lower bone's IMU rotation, so the upper bone has a
     visual direction (orientation network input, eq. 14) although the cameras never saw its
-    tip (egovip addition; docs/pipeline.md). ``ours`` and ``ours8`` only."""
+    tip (egovip option; docs/pipeline.md). ``ours`` and ``ours8`` only. Off by default: on the
+    comparison clips it changed nothing that matters (5.27 vs 5.21 cm with the network's
+    detections, 3.39 vs 3.40 cm with detections from the ground truth)."""
     fit_shape: bool = True
     """Fit the body shape (eq. 4) over the sequence at the end of ``run`` (needs anny)."""
     pose_params: bool = True

@@ -471,6 +471,7 @@ class _State:
     T_world_head_prev: np.ndarray | None = None
     lengths: np.ndarray | None = None
     length_count: np.ndarray = field(default_factory=lambda: np.zeros(len(sk.BONES)))
+    prior_cache: np.ndarray | None = None  # bone_lengths with the prior, until lengths change
     reject_run: np.ndarray = field(default_factory=lambda: np.zeros(sk.K, dtype=int))
     age: np.ndarray = field(default_factory=lambda: np.full(sk.K, 1 << 20))  # frames since seen
 
@@ -612,12 +613,15 @@ class MultiViewFusion:
             return self.rest_bone_lengths.copy()
         if self.prior is None:
             return s.lengths.copy()
+        if s.prior_cache is not None:
+            return s.prior_cache.copy()
         known = s.length_count >= max(self.config.length_prior_count, 1)
         known[_SPINE] = True  # set by the detected spine at initialisation
         cond = self.prior.conditional(s.lengths, known)
         # A bone measured at least once: its running mean, which started from the prior's
         # value (the prior counts once, as the paper's rest length does).
-        return np.where(s.length_count > 0, s.lengths, cond)
+        s.prior_cache = np.where(s.length_count > 0, s.lengths, cond)
+        return s.prior_cache.copy()
 
     # -- pieces ---------------------------------------------------------------------------
     def _init_lengths(self, det: DetectionFrame, use: np.ndarray) -> None:
@@ -633,6 +637,7 @@ class MultiViewFusion:
                         model, scale)
             return
         self._s.lengths = self.rest_bone_lengths * scale
+        self._s.prior_cache = None
         if self.prior is not None:  # the other bones from the prior given the spine
             known = np.zeros(len(sk.BONES), bool)
             known[_SPINE] = True
@@ -656,6 +661,7 @@ class MultiViewFusion:
         n = np.minimum(s.length_count[b] + 1.0, float(self.config.length_window))
         s.lengths[b] += (meas[ok] - s.lengths[b]) / (n + 1.0)  # the rest value counts once
         s.length_count[b] = n
+        s.prior_cache = None
 
     def _filter(self, det: DetectionFrame, use: np.ndarray, prev: np.ndarray,
                 lengths: np.ndarray) -> np.ndarray:

@@ -256,7 +256,14 @@ def model_card_markdown(card: dict) -> str:
                   f"--variant {cfg.get('variant')} --epochs {cfg.get('epochs')} "
                   + (f"--max-steps {cfg['max_steps']} " if cfg.get("max_steps") else "")
                   + (f"--max-minutes {cfg['max_minutes']:g} " if cfg.get("max_minutes") else "")
-                  + f"--batch {cfg.get('batch')} --threads {cfg.get('threads')} "
+                  + f"--batch {cfg.get('batch')} "
+                  + (f"--lr {cfg['lr']:g} " if cfg.get("lr", 2e-3) != 2e-3 else "")
+                  + (f"--input-size {cfg['input_size']} " if cfg.get("input_size") else "")
+                  + (f"--leg-oversample {cfg['leg_oversample']:g} "
+                     if cfg.get("leg_oversample", 1.0) != 1.0 else "")
+                  + (f"--precision {cfg['precision']} "
+                     if cfg.get("precision", "fp32") != "fp32" else "")
+                  + f"--threads {cfg.get('threads')} "
                   f"--workers {cfg.get('workers')} --seed {cfg.get('seed')} --out {cfg.get('out')}",
                   "```", "",
                   "A stopped run continues with the same command plus `--resume` (the time "
