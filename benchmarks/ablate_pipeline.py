@@ -5,16 +5,18 @@ detections (``results/<clip>/det_fast.npz``) or with detections made from the gr
 once per variant, and prints table 2's position and orientation means::
 
     .venv/bin/python benchmarks/ablate_pipeline.py build/compare \\
-        --variants base,no-prior,no-floor,infer,oracle-rw,oracle-upper
+        --variants base,no-stature,no-prior,no-floor,infer,oracle-rw,oracle-upper,oracle-spine
 
 Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 
 * ``base``: the shipped configuration.
 * ``no-prior``: bone lengths by the paper's rule (``MultiViewConfig.length_prior=False``).
 * ``no-floor``: no leg lengths from the floor (``FloorConfig.floor_z=None``).
+* ``no-stature``: no hip depth from the headset height (``StatureConfig.enabled``).
 * ``infer``: elbows / knees placed from a seen wrist / ankle (``infer_hidden_middle``).
 * ``oracle-rw``: the IMU offsets ``R^W`` replaced by the truth (perfect calibration, 4.4).
 * ``oracle-upper``: the orientation network's upper bones replaced by the truth (4.5).
+* ``oracle-spine``: the hips pulled to the true spine length instead of the stature cue's.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 """
@@ -33,7 +35,7 @@ from egovip.evaluate import frame_errors, summarize
 from egovip.fusion.imu_calib import ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
-from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig
+from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig, StatureConfig
 from egovip.vision.detector import (
     GroundTruthDetector,
     GroundTruthNoise,
@@ -41,7 +43,8 @@ from egovip.vision.detector import (
     load_detections,
 )
 
-KNOWN = {"base", "no-prior", "no-floor", "infer", "oracle-rw", "oracle-upper"}
+KNOWN = {"base", "no-prior", "no-floor", "no-stature", "infer", "oracle-rw", "oracle-upper",
+         "oracle-spine"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -80,7 +83,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
         method=method, fit_shape=False, pose_params=False,
         infer_hidden_middle="infer" in parts,
         multiview=MultiViewConfig(length_prior="no-prior" not in parts),
-        floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig())
+        floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(),
+        stature=StatureConfig(enabled="no-stature" not in parts))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):
         cap = capture_io.load(clip)
@@ -94,6 +98,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
         if "oracle-rw" in parts:
             rec.calib.__class__ = _TrueOffsets
             rec.calib.true_R_W = np.asarray(gt["imu_offsets"])[rec._imu_idx]
+        if "oracle-spine" in parts:
+            rec.spine_oracle_m = float(np.asarray(gt["bone_lengths"])[0])
         if "oracle-upper" in parts and method == "ours":
             rec._orient = _TrueUpperBones(rec._orient, np.asarray(gt["bone_rot"]))
         errs.append(frame_errors(gt, rec.run(cap, detections=det, progress=False)))

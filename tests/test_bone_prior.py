@@ -93,3 +93,54 @@ def test_shipped_prior_predicts_the_legs_of_new_random_bodies():
              np.mean(err_prior) * 1e3, np.mean(err_scaled) * 1e3)
     assert np.mean(err_prior) < 0.5 * np.mean(err_scaled)
     assert np.mean(err_prior) < 0.012
+
+
+def test_spine_from_head_height_is_fitted_and_round_trips(tmp_path):
+    """A dataset whose spines are an exact linear function of the headset height."""
+    import dataclasses
+
+    from egovip.fusion.bone_prior import fit_spine_from_head
+
+    folder = tmp_path / "ds" / "sequences" / "train"
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(6):
+        H = rng.uniform(1.4, 1.8)
+        T = np.tile(np.eye(4), (50, 1, 1))
+        T[:, 2, 3] = H - 0.1 * np.linspace(0, 1, 50)  # the 90th percentile is near H
+        L = sk.DEFAULT_BONE_LENGTHS.copy()
+        L[sk.B["spine"]] = 0.1 + 0.25 * np.quantile(T[:, 2, 3], 0.9)
+        np.savez(folder / f"s{i}.npz", gt_T_world_head=T, gt_bone_lengths=L)
+    a, b, sd = fit_spine_from_head(tmp_path / "ds")
+    assert abs(a - 0.1) < 1e-9 and abs(b - 0.25) < 1e-9 and sd < 1e-9
+    prior = dataclasses.replace(prior_from_lengths(np.exp(rng.normal(-1, 0.1, (20, N)))),
+                                spine_from_head=(a, b, sd))
+    back = BoneLengthPrior.from_file(prior.save(tmp_path / "p.json"))
+    assert abs(back.spine_from_head_height(1.6) - 0.5) < 1e-7
+    with pytest.raises(InputError):
+        fit_spine_from_head(tmp_path / "missing")
+
+
+def test_hips_move_along_their_rays_to_the_expected_spine():
+    """Hips placed 10 % too near (depth shrunk about the headset origin) return to the true
+    spine length with gain 1, and part way with the default gain."""
+    from egovip.fusion.multiview import MultiViewConfig, MultiViewFusion
+    from egovip.rig.headset import default_rig
+
+    X_true = np.zeros((sk.K, 3))
+    X_true[sk.J["neck"]] = [0.0, 0.05, -0.15]
+    X_true[sk.J["l_hip"]] = [-0.1, 0.1, -0.7]
+    X_true[sk.J["r_hip"]] = [0.1, 0.1, -0.7]
+    hips = [sk.J["l_hip"], sk.J["r_hip"]]
+    spine = np.linalg.norm(X_true[hips].mean(0) - X_true[sk.J["neck"]])
+    for gain in (1.0, 0.7):
+        fusion = MultiViewFusion(default_rig(), MultiViewConfig(hip_rescale_gain=gain))
+        fusion.spine_target_m = spine
+        X = X_true.copy()
+        X[hips] *= 0.9
+        fusion._rescale_hips(X)
+        s = np.linalg.norm(X[hips[0]]) / np.linalg.norm(X_true[hips[0]])
+        np.testing.assert_allclose(s, 1.0 - (1 - gain) * 0.1 / 0.9 * 0.9, atol=0.02)
+        np.testing.assert_allclose(X[sk.J["neck"]], X_true[sk.J["neck"]])
+        if gain == 1.0:
+            np.testing.assert_allclose(X[hips], X_true[hips], atol=1e-9)

@@ -316,6 +316,12 @@ def _cmd_train_bone_prior(args: argparse.Namespace) -> int:
         raise InputError("--bodies", f"must be at least 2, got {args.bodies}")
     t0 = time.monotonic()
     prior = fit_bone_length_prior(BodyModel.load(), args.bodies, args.seed)
+    if args.stature_data:
+        import dataclasses
+
+        from egovip.fusion.bone_prior import fit_spine_from_head
+
+        prior = dataclasses.replace(prior, spine_from_head=fit_spine_from_head(args.stature_data))
     out = prior.save(args.out)
     sys.stdout.write(f"wrote {out} ({args.bodies} bodies, seed {args.seed}, "
                      f"{time.monotonic() - t0:.0f} s)\n")
@@ -479,6 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
     tbp.add_argument("--out", required=True, metavar="FILE.json")
     tbp.add_argument("--bodies", type=int, default=2000)
     tbp.add_argument("--seed", type=int, default=0)
+    tbp.add_argument("--stature-data", metavar="DIR", default=None,
+                     help="an egovip dataset: also fit the spine length from the headset height")
     tbp.set_defaults(func=_cmd_train_bone_prior)
 
     td = trsub.add_parser("detector", help="train the joint detector (paper 4.2)")

@@ -37,6 +37,7 @@ import dataclasses
 import json
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,6 +112,24 @@ class FloorConfig:
 
 
 @dataclass(frozen=True)
+class StatureConfig:
+    """Hip depth from the wearer's stature (egovip addition; docs/pipeline.md).
+
+    The detector's hip depth regresses to the mean body (tall bodies get hips too high). The
+    headset's height over the floor (VSLAM) is a stature cue: the bone prior's
+    ``spine_from_head`` gives the expected spine length for the 90th percentile of that height
+    over the frames so far, and the multi-view step moves the hips along their rays toward it
+    (``MultiViewConfig.hip_rescale_gain``). Needs ``FloorConfig.floor_z`` and the prior;
+    ``ours`` and ``ours8`` only (``hg3d`` stays the paper's baseline)."""
+
+    enabled: bool = True
+    min_frames: int = 30
+    """Frames of headset height before the cue is used."""
+    window: int = 1800
+    """Frames kept for the quantile (60 s at 30 fps)."""
+
+
+@dataclass(frozen=True)
 class ReconstructorConfig:
     """Everything a reconstruction depends on (saved in every result)."""
 
@@ -124,6 +143,7 @@ class ReconstructorConfig:
     imu_calib: ImuCalibConfig = field(default_factory=ImuCalibConfig)
     body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
     floor: FloorConfig = field(default_factory=FloorConfig)
+    stature: StatureConfig = field(default_factory=StatureConfig)
     infer_hidden_middle: bool = False
     """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
     ``tip - l_lower d(R_lower)`` from the lower bone's IMU rotation, so the upper bone has a
@@ -413,6 +433,8 @@ class Reconstructor:
                                  "train orient, or pass --orient-net)")
             self._orient = OrientationNetwork.from_file(path)
         self.report: StepReport | None = None
+        self.spine_oracle_m: float | None = None
+        """A known spine length (m) for diagnostics (benchmarks/ablate_pipeline.py)."""
         self.reset()
 
     # ------------------------------------------------------------------------------ state
@@ -424,6 +446,7 @@ class Reconstructor:
         self.body.reset()
         self.features.reset()
         self.legs.reset()
+        self._head_heights: deque = deque(maxlen=max(self.config.stature.window, 1))
         if self._orient is not None:
             self._orient.reset()
         self._state: BodyState | None = None
@@ -466,6 +489,7 @@ class Reconstructor:
                                 p_head=det.p_head)
         t1 = time.perf_counter()
         prev = None if self._state is None else self._state.joints_world
+        self.fusion.spine_target_m = self._spine_target(frame)
         mv = self.fusion.step(dframe, frame.T_world_head, prev)
         timings["multiview"] = (time.perf_counter() - t1) * 1e3
 
@@ -531,6 +555,22 @@ class Reconstructor:
             timings["detector"] = float(getattr(frame.detection, "latency_ms", 0.0))
         self.report = StepReport(det, mv, imu_res, upper, timings, latency, float(frame.t))
         return state
+
+    def _spine_target(self, frame: Frame) -> float | None:
+        """The spine length the hips are pulled to (``MultiViewFusion.spine_target_m``)."""
+        cfg, floor_z = self.config.stature, self.config.floor.floor_z
+        prior = self.fusion.prior
+        if self.method == "hg3d":  # the paper's visual-only baseline stays as it was
+            return None
+        if cfg.enabled and floor_z is not None:
+            self._head_heights.append(float(frame.T_world_head[2, 3]) - floor_z)
+        if self.spine_oracle_m is not None:
+            return float(self.spine_oracle_m)
+        if (not cfg.enabled or prior is None or prior.spine_from_head is None
+                or len(self._head_heights) < cfg.min_frames):
+            return None
+        H = float(np.quantile(np.asarray(self._head_heights), prior.head_quantile))
+        return prior.spine_from_head_height(H)
 
     # ------------------------------------------------------------------------------ a capture
     def run(self, capture, detections=None, progress: bool = True,

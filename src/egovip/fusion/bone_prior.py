@@ -51,6 +51,10 @@ class BoneLengthPrior:
     bodies: int = 0
     seed: int | None = None
     ridge: float = 1e-6
+    spine_from_head: tuple[float, float, float] | None = None
+    """(a, b, residual std): spine length ~ a + b H, with H the 90th percentile of the
+    headset's height over the floor in a sequence (a stature cue; ``fit_spine_from_head``)."""
+    head_quantile: float = 0.9
 
     def __post_init__(self) -> None:
         n = len(sk.BONES)
@@ -84,9 +88,19 @@ class BoneLengthPrior:
         out[u] = np.exp(mu[u] + S[np.ix_(u, k)] @ y)
         return out
 
+    def spine_from_head_height(self, head_height_m: float) -> float | None:
+        """The expected spine length for a headset height quantile (None: no such model)."""
+        if self.spine_from_head is None:
+            return None
+        a, b, _ = self.spine_from_head
+        return float(a + b * head_height_m)
+
     def to_dict(self) -> dict:
         return {"format": PRIOR_FORMAT, "version": 1, "bones": list(sk.BONES),
                 "bodies": self.bodies, "seed": self.seed, "ridge": self.ridge,
+                "spine_from_head": (None if self.spine_from_head is None
+                                    else [round(float(v), 8) for v in self.spine_from_head]),
+                "head_quantile": self.head_quantile,
                 "mean_log": np.asarray(self.mean_log, float).round(8).tolist(),
                 "cov_log": np.asarray(self.cov_log, float).round(10).tolist()}
 
@@ -113,9 +127,14 @@ class BoneLengthPrior:
         if d.get("bones") != list(sk.BONES):
             raise InputError(path, f"bones {d.get('bones')} differ from {list(sk.BONES)}")
         try:
+            sfh = d.get("spine_from_head")
+            if sfh is not None and (len(sfh) != 3 or not np.all(np.isfinite(sfh))):
+                raise ValueError("spine_from_head must be 3 finite numbers")
             return cls(mean_log=np.asarray(d["mean_log"], float),
                        cov_log=np.asarray(d["cov_log"], float), bodies=int(d.get("bodies", 0)),
-                       seed=d.get("seed"), ridge=float(d.get("ridge", 1e-6)))
+                       seed=d.get("seed"), ridge=float(d.get("ridge", 1e-6)),
+                       spine_from_head=None if sfh is None else tuple(float(v) for v in sfh),
+                       head_quantile=float(d.get("head_quantile", 0.9)))
         except KeyError as e:
             raise InputError(path, f"missing field {e.args[0]!r}") from None
         except (TypeError, ValueError) as e:
@@ -151,3 +170,24 @@ def fit_bone_length_prior(body_model, bodies: int = 2000, seed: int = 0,
                           progress: bool = True) -> BoneLengthPrior:
     """The prior of ``bodies`` random anny bodies."""
     return prior_from_lengths(sample_bone_lengths(body_model, bodies, seed, progress), seed)
+
+
+def fit_spine_from_head(data: str | Path, quantile: float = 0.9) -> tuple[float, float, float]:
+    """Least squares ``spine ~ a + b H`` over the training sequences of an ``egovip dataset``
+    folder (``sequences/train/*.npz``), H the ``quantile`` of the true headset height over the
+    floor (z = 0) in each sequence; returns (a, b, residual std)."""
+    files = sorted(Path(data, "sequences", "train").glob("*.npz"))
+    if len(files) < 3:
+        raise InputError(Path(data, "sequences", "train"), "needs at least 3 training sequences")
+    H, L = [], []
+    for f in files:
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                H.append(np.quantile(z["gt_T_world_head"][:, 2, 3], quantile))
+                L.append(z["gt_bone_lengths"][sk.B["spine"]])
+        except KeyError as e:
+            raise InputError(f, f"missing array {e.args[0]!r}") from None
+    A = np.column_stack([H, np.ones(len(H))])
+    (b, a), *_ = np.linalg.lstsq(A, np.asarray(L), rcond=None)
+    resid = np.asarray(L) - A @ np.array([b, a])
+    return float(a), float(b), float(resid.std())

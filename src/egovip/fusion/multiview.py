@@ -407,6 +407,14 @@ class MultiViewConfig:
     """Measurements after which a bone counts as known to the prior's conditional mean of
     the unmeasured bones. A bone measured at least once keeps its running mean, which
     starts from the prior's value (counted once, as the paper's rest length is)."""
+    hip_rescale_gain: float = 0.7
+    """How far the hips move toward the expected spine length when one is given
+    (``MultiViewFusion.spine_target_m``); 0: never. In inverse-variance terms
+    ``s_det^2 / (s_det^2 + s_cue^2)``: the shipped detector's per-clip spine error is 3.2 cm
+    RMS on the comparison captures and the stature cue's 1.6 cm, which gives 0.8; a detector
+    that measures the spine well wants a small gain (docs/pipeline.md)."""
+    hip_rescale_range: tuple[float, float] = (0.85, 1.15)
+    """Bounds of the hips' depth scale."""
     length_gate: float = 0.3
     """Bone length measurements further than this fraction from the current value are
     ignored."""
@@ -603,6 +611,28 @@ class MultiViewFusion:
     def reset(self) -> None:
         """Forget the previous frame and the bone lengths."""
         self._s = _State()
+        self.spine_target_m: float | None = None
+        """An expected spine length (neck to hip centre, m) from outside the images, e.g.
+        the body's stature (``pipeline``); None: the hips stay where the detections put them."""
+
+    def _rescale_hips(self, X: np.ndarray) -> None:
+        """Move both hips along the rays from the headset origin (their depth, which the
+        detector estimates worst) so that the neck to hip-centre distance approaches
+        ``spine_target_m``: ``hips *= 1 + gain (s - 1)``, ``|s c - neck| = L``, s bounded to
+        ``hip_rescale_range``."""
+        cfg = self.config
+        n, c = X[sk.J["neck"]], X[_HIPS].mean(0)
+        if not (np.all(np.isfinite(n)) and np.all(np.isfinite(c))):
+            return
+        L = float(self.spine_target_m)
+        cc, cn = float(c @ c), float(c @ n)
+        disc = cn * cn - cc * (float(n @ n) - L * L)
+        if cc < 1e-9 or disc < 0:
+            return
+        s = (cn + np.sqrt(disc)) / cc  # the root beyond the neck
+        lo, hi = cfg.hip_rescale_range
+        s = float(np.clip(1.0 + cfg.hip_rescale_gain * (s - 1.0), lo, hi))
+        X[_HIPS] *= s
 
     @property
     def bone_lengths(self) -> np.ndarray:
@@ -773,6 +803,8 @@ class MultiViewFusion:
                 w[~np.isfinite(X_par).all(-1), 1] = 0.0
             X[sel] = solve_joints(self.cams, X_start[sel], meas[:, sel], keep[:, sel], w,
                                   prev[sel], X_par, bone_len[sel], cfg)
+            if lvl == 0 and self.spine_target_m is not None:
+                self._rescale_hips(X)
         valid = np.isfinite(X).all(-1)
         if have_lengths:
             self._update_lengths(X, _mean_points(det.p_head, keep))
