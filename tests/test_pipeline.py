@@ -263,3 +263,24 @@ def test_hidden_elbow_and_knee_follow_the_seen_tip_and_the_lower_bone(cap8):
     assert ok[hidden].all() and not ok[sk.J["r_elbow"]] and np.isnan(J[sk.J["r_elbow"]]).all()
     np.testing.assert_array_equal(J[valid], J_in[valid])
     assert not np.shares_memory(J, J_in)
+
+
+def test_stature_cue_pulls_hips_that_are_too_near_back(cap8, gt_det):
+    """Hip detections 8 % too near the cameras (the depth bias of a network that regresses
+    to the mean body): the headset height's spine length moves the hips back."""
+    from egovip.pipeline import StatureConfig
+
+    det = dataclasses.replace(gt_det, depth=gt_det.depth.copy(), p_head=gt_det.p_head.copy())
+    hips = [sk.J["l_hip"], sk.J["r_hip"]]
+    for c, view in enumerate(("left", "right")):
+        centre = cap8.rig.camera(view).T_head_cam[:3, 3]
+        det.depth[:, c, hips] *= 0.92
+        det.p_head[:, c, hips] = centre + 0.92 * (det.p_head[:, c, hips] - centre)
+    err = {}
+    for on in (True, False):
+        res = Reconstructor(cap8.rig, _config("ours", stature=StatureConfig(enabled=on)),
+                            fps=cap8.fps).run(cap8, detections=det, progress=False)
+        late = slice(40, None)  # once the cue has 30 frames
+        err[on] = np.linalg.norm(res.joints[late][:, hips] - cap8.groundtruth["joints"][late][:, hips],
+                                 axis=-1).mean()
+    assert err[True] < 0.75 * err[False], err
