@@ -138,7 +138,8 @@ class BoneLengthPrior:
         except KeyError as e:
             raise InputError(path, f"missing field {e.args[0]!r}") from None
         except (TypeError, ValueError) as e:
-            raise InputError(path, f"bad mean_log / cov_log: {e}") from None
+            raise InputError(path, f"bad prior fields (mean_log, cov_log, spine_from_head): {e}"
+                             ) from None
 
 
 def prior_from_lengths(lengths: np.ndarray, seed: int | None = None) -> BoneLengthPrior:
