@@ -5,14 +5,18 @@ detections (``results/<clip>/det_fast.npz``) or with detections made from the gr
 once per variant, and prints table 2's position and orientation means::
 
     .venv/bin/python benchmarks/ablate_pipeline.py build/compare \\
-        --variants base,no-stature,no-prior,no-floor,infer,oracle-rw,oracle-upper,oracle-spine
+        --variants base,no-depth-scale,no-hip-rescale,no-stature+no-depth-scale,no-prior,no-floor,\\
+            infer,oracle-rw,oracle-upper,oracle-spine
 
 Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 
 * ``base``: the shipped configuration.
 * ``no-prior``: bone lengths by the paper's rule (``MultiViewConfig.length_prior=False``).
 * ``no-floor``: no leg lengths from the floor (``FloorConfig.floor_z=None``).
-* ``no-stature``: no hip depth from the headset height (``StatureConfig.enabled``).
+* ``no-stature``: no hip depth from the headset height (``StatureConfig.enabled``); the
+  cached detections keep their wearer-scale depth correction (add ``no-depth-scale``).
+* ``no-depth-scale``: the detections' wearer-scale factors undone (``depth_factor``).
+* ``no-hip-rescale``: no hip move toward the stature cue's spine (``hip_rescale_gain`` 0).
 * ``infer``: elbows / knees placed from a seen wrist / ankle (``infer_hidden_middle``).
 * ``oracle-rw``: the IMU offsets ``R^W`` replaced by the truth (perfect calibration, 4.4).
 * ``oracle-upper``: the orientation network's upper bones replaced by the truth (4.5).
@@ -39,12 +43,24 @@ from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig, Sta
 from egovip.vision.detector import (
     GroundTruthDetector,
     GroundTruthNoise,
+    back_project,
     detect_capture,
     load_detections,
 )
 
-KNOWN = {"base", "no-prior", "no-floor", "no-stature", "infer", "oracle-rw", "oracle-upper",
-         "oracle-spine"}
+
+def without_depth_scale(det, rig):
+    """The detections with the wearer-scale factors they carry undone (p_head recomputed)."""
+    if det.depth_factor is None:
+        return det
+    det.depth = det.depth / det.depth_factor
+    for v, name in enumerate(("left", "right")):
+        det.p_head[:, v] = back_project(det.px[:, v], det.depth[:, v], rig.camera(name))[1]
+    det.depth_factor = np.ones_like(det.depth)
+    return det
+
+KNOWN = {"base", "no-prior", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
+         "infer", "oracle-rw", "oracle-upper", "oracle-spine"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -82,7 +98,9 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
     cfg = ReconstructorConfig(
         method=method, fit_shape=False, pose_params=False,
         infer_hidden_middle="infer" in parts,
-        multiview=MultiViewConfig(length_prior="no-prior" not in parts),
+        multiview=MultiViewConfig(length_prior="no-prior" not in parts,
+                                  **({"hip_rescale_gain": 0.0} if "no-hip-rescale" in parts
+                                     else {})),
         floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(),
         stature=StatureConfig(enabled="no-stature" not in parts))
     errs = []
@@ -94,6 +112,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
             det = detect_capture(cap, GroundTruthDetector(noise), progress=False)
         else:
             det = load_detections(folder / "results" / clip.name / f"{detections}.npz")
+            if "no-depth-scale" in parts:
+                det = without_depth_scale(det, cap.rig)
         rec = Reconstructor(cap.rig, cfg, fps=cap.fps)
         if "oracle-rw" in parts:
             rec.calib.__class__ = _TrueOffsets

@@ -26,6 +26,8 @@ from egovip.vision.data import (
     DetectorDataset,
     EpochSampler,
     leg_oversampling_weights,
+    read_rgb,
+    resize_pixels,
     rotation_about,
 )
 from egovip.vision.detector import (
@@ -39,7 +41,7 @@ from egovip.vision.detector import (
     load_detections,
     save_detections,
 )
-from egovip.vision.evaluate import evaluate_detections
+from egovip.vision.evaluate import evaluate_detections, evaluate_on_split
 from egovip.vision.export import ExportModel, export_onnx, quantize_int8
 from egovip.vision.losses import LossConfig, detector_loss, js_divergence
 from egovip.vision.network import PRESETS, DetectorConfig, StackedHourglass3D, StageOutput
@@ -568,3 +570,138 @@ def test_model_card_command_parses_back_to_the_run_config():
     for key in ("data", "out", "preset", "variant", "epochs", "max_steps", "max_minutes",
                 "batch", "lr", "leg_oversample", "precision", "threads", "workers", "seed"):
         assert getattr(args, key) == getattr(cfg, key), key
+
+
+def test_split_scores_against_the_detectors_own_outputs(peaked_onnx, dataset, tmp_path, capsys):
+    """Oracle for ``egovip eval DATASET_DIR MODEL.onnx``: a test split labelled with the
+    detector's own outputs scores 0 cm and F1 1; the same labels 5 cm farther along each ray
+    score 5 cm in 3D and in depth, with the 2D error still 0."""
+    import shutil
+
+    from egovip.cli import main
+
+    det = Detector.from_file(peaked_onnx)
+    root = tmp_path / "ds"
+    shutil.copytree(dataset, root)
+    src = root / "detector" / "val" / "job0"
+    dst = root / "detector" / "test" / "job0"
+    dst.mkdir(parents=True)
+    with np.load(src / "labels.npz") as z:
+        names = z["image"]
+    cam = default_rig().camera("left")
+    confs = [det.run(det.preprocess(read_rgb(src / name))[None])[1] for name in names]
+    det.threshold = float(np.median(confs))  # about half the joints "visible"
+    rows = {"px": [], "depth": [], "code": []}
+    for name in names:
+        shutil.copy(src / name, dst / name)
+        px_in, conf, depth = det.run(det.preprocess(read_rgb(dst / name))[None])
+        rows["px"].append(resize_pixels(px_in[0], det.input_size, cam.width))
+        rows["depth"].append(depth[0] + 0.05)
+        rows["code"].append(np.where(conf[0] > det.threshold, 0, 1).astype(np.int8))
+    lab = {k: np.stack(v) for k, v in rows.items()}
+    assert (lab["code"] == 0).any() and (lab["code"] == 1).any()
+    np.savez(dst / "labels.npz", image=names, inv_depth=np.clip((2 - lab["depth"]) / 2, 0, 1),
+             **lab)
+
+    s = evaluate_on_split(root, det, "test", progress=False)
+    assert s.frames == len(names) and s.visibility["f1"] == 1.0
+    assert s.visible_2d_px["mean"] < 1e-3
+    assert abs(s.depth_cm["mean"] - 5.0) < 1e-3 and abs(s.visible_3d_cm["mean"] - 5.0) < 1e-3
+    assert s.visible_3d_cm["count"] == int((lab["code"] == 0).sum())
+
+    model = tmp_path / "m.onnx"  # the CLI reads the threshold from the card
+    shutil.copy(peaked_onnx, model)
+    card = json.loads(peaked_onnx.with_suffix(".json").read_text())
+    model.with_suffix(".json").write_text(json.dumps({**card, "conf_threshold": det.threshold}))
+    assert main(["eval", str(root), str(model), "--split", "test", "--json",
+                 "--max-images", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frames"] == 3 and abs(out["depth_cm"]["mean"] - 5.0) < 1e-3
+    assert main(["eval", str(root), str(model), "--split", "train"]) == 0  # a table
+    assert "l_wrist" in capsys.readouterr().out
+    with pytest.raises(InputError, match="no images"):
+        evaluate_on_split(tmp_path / "ds", det, "test2", progress=False)
+    assert main(["eval", str(root), str(src / "labels.npz")]) == 2
+    assert "needs a detector model (.onnx)" in capsys.readouterr().err
+
+
+# -- wearer-scale depth correction ----------------------------------------------------------
+def test_wearer_height_is_a_running_quantile():
+    from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
+
+    w = WearerHeight(WearerHeightConfig(quantile=0.5, window=3, min_frames=2))
+    assert w.step(1.0) is None  # before min_frames
+    assert w.step(2.0) == 1.5
+    assert w.step(np.nan) == 1.5  # a lost VSLAM frame changes nothing
+    assert w.step(6.0) == 2.0 and w.step(7.0) == 6.0  # the window keeps the last 3
+    assert WearerHeight().series([1.7] * 4) == [1.7] * 4  # the default gives a cue at once
+    with pytest.raises(InputError, match="quantile"):
+        WearerHeightConfig(quantile=0.0)
+
+
+def test_depth_scale_fit_recovers_a_known_bias_and_removes_it(peaked_onnx, dataset, tmp_path):
+    """Labels whose ranges are the network's divided by exp(a_j + b_j H) for two wearers of
+    different headset heights: the fit gives a_j and b_j back, the detector with them in its
+    card reports the true ranges, and the split scores drop to 0 cm from several."""
+    import shutil
+
+    from egovip.vision.depth_scale import DepthScale, fit_depth_scale
+
+    det = Detector.from_file(peaked_onnx)
+    root = tmp_path / "ds"
+    shutil.copytree(dataset, root)
+    src = root / "detector" / "val" / "job0"
+    with np.load(src / "labels.npz") as z:
+        names = z["image"]
+    a_true = np.linspace(0.2, 0.5, sk.K)
+    b_true = -np.linspace(0.1, 0.3, sk.K)
+    cam = default_rig().camera("left")
+    for split in ("train", "test"):
+        shutil.rmtree(root / "detector" / split, ignore_errors=True)
+        for job, H in (("tall", 1.85), ("short", 1.45)):
+            dst = root / "detector" / split / job
+            dst.mkdir(parents=True)
+            rows = {"px": [], "depth": [], "code": []}
+            for name in names:
+                shutil.copy(src / name, dst / name)
+                px_in, conf, depth = det.run(det.preprocess(read_rgb(dst / name))[None])
+                rows["px"].append(resize_pixels(px_in[0], det.input_size, cam.width))
+                rows["depth"].append(depth[0] * np.exp(-(a_true + b_true * H)))
+                rows["code"].append(np.zeros(sk.K, np.int8))  # every joint visible
+            lab = {k: np.stack(v) for k, v in rows.items()}
+            np.savez(dst / "labels.npz", image=names, frame=np.arange(len(names)),
+                     inv_depth=np.clip((2 - lab["depth"]) / 2, 0, 1), **lab)
+            head = np.tile(np.eye(4), (len(names), 1, 1))
+            head[:, 2, 3] = H
+            (root / "sequences" / split).mkdir(parents=True, exist_ok=True)
+            np.savez(root / "sequences" / split / f"{job}.npz", head_vslam=head)
+    det.threshold = -1.0  # every joint reported visible
+    scale = fit_depth_scale(root, det, "train", image_step=1, min_samples=4, progress=False)
+    # Joints the tiny network puts at range 0 (clipped) have no ratio: they share the pooled fit.
+    own = np.array([scale.fit["samples_per_joint"][n] >= 4 for n in sk.JOINTS])
+    assert own.sum() >= 6
+    assert np.abs(scale.intercept - a_true)[own].max() < 1e-4
+    assert np.abs(scale.slope - b_true)[own].max() < 1e-4
+    assert scale.fit["log_ratio_std_after"] < 1e-5 < scale.fit["log_ratio_std_before"]
+    back = DepthScale.from_dict(json.loads(json.dumps(scale.to_dict())))
+    assert np.allclose(back.factor(1.6), scale.factor(1.6)) and np.all(back.factor(None) == 1)
+
+    raw = evaluate_on_split(root, det, "test", progress=False)
+    det.depth_scale = back
+    fixed = evaluate_on_split(root, det, "test", progress=False)
+    assert raw.depth_cm["mean"] > 3.0 and fixed.depth_cm["mean"] < 1e-3
+    assert fixed.visible_3d_cm["mean"] < 1e-3  # pooled joints sit at range 0 either way
+    # The stereo pair: the right view (flipped) gets its joints' factors mirrored back.
+    img = np.ascontiguousarray(read_rgb(src / names[0]))
+    L, R = default_rig().camera("left"), default_rig().camera("right")
+    out = det.detect_pair(img, np.ascontiguousarray(img[:, ::-1]), L, R, wearer_height=1.85)
+    f = back.factor(1.85)
+    assert np.allclose(out.depth_factor[0], f) and np.allclose(out.depth_factor[1],
+                                                                 f[sk.JOINT13_MIRROR])
+    plain = det.detect_pair(img, np.ascontiguousarray(img[:, ::-1]), L, R)
+    assert np.allclose(out.depth, plain.depth * out.depth_factor)
+    assert np.all(plain.depth_factor == 1)
+    with pytest.raises(InputError, match="depth_scale"):
+        DepthScale.from_dict({"intercept": [0.0] * sk.K}, "card")
+    with pytest.raises(InputError, match="too few"):
+        fit_depth_scale(root, det, "train", image_step=1, min_samples=10**6, progress=False)

@@ -184,7 +184,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     else:
         det = Detector.from_file(Path(args.model) if args.model else default_model_path(),
                                  threads=args.threads, threshold=args.threshold)
-    out = save_detections(Path(args.out), detect_capture(cap, det))
+    floor_z = None if args.no_depth_scale else args.floor_z
+    out = save_detections(Path(args.out), detect_capture(cap, det, floor_z=floor_z))
     sys.stdout.write(f"wrote {out} ({cap.n_frames} frames, detector {det.name})\n")
     return 0
 
@@ -194,6 +195,19 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from egovip.errors import InputError
     from egovip.vision.detector import is_detections_file, load_detections
 
+    if (Path(args.capture) / "dataset.json").is_file():  # a training set: score a detector
+        if Path(args.result).suffix != ".onnx":
+            raise InputError(args.result, "scoring a dataset split needs a detector model (.onnx)")
+        from egovip.vision.evaluate import evaluate_on_split
+
+        if args.max_images is not None and args.max_images < 1:
+            raise InputError("--max-images", f"must be a positive count, got {args.max_images}")
+
+        scores = evaluate_on_split(args.capture, args.result, args.split, threads=args.threads,
+                                   max_images=args.max_images,
+                                   depth_scale=not args.no_depth_scale)
+        sys.stdout.write((scores.to_json() if args.json else scores.table()) + "\n")
+        return 0
     cap = capture.load(args.capture)
     from egovip.errors import load_npz
 
@@ -325,6 +339,38 @@ def _cmd_train_bone_prior(args: argparse.Namespace) -> int:
     out = prior.save(args.out)
     sys.stdout.write(f"wrote {out} ({args.bodies} bodies, seed {args.seed}, "
                      f"{time.monotonic() - t0:.0f} s)\n")
+    return 0
+
+
+def _cmd_train_depth_scale(args: argparse.Namespace) -> int:
+    import time
+
+    from egovip.errors import InputError
+    from egovip.vision.depth_scale import fit_depth_scale
+    from egovip.vision.detector import Detector
+
+    if args.image_step < 1:
+        raise InputError("--image-step", f"must be a positive step, got {args.image_step}")
+    t0 = time.monotonic()
+    model = Path(args.model)
+    det = Detector.from_file(model, threads=args.threads)
+    if det.variant == "hg3d":
+        raise InputError(model, "the hg3d baseline stays as the paper has it: no depth scale")
+    scale = fit_depth_scale(args.data, det, args.split, args.image_step, threads=args.threads)
+    scale.fit["command"] = ("egovip train depth-scale " + " ".join(
+        [f"--data {args.data}", f"--model {args.model}", f"--split {args.split}",
+         f"--image-step {args.image_step}"]))
+    scale.fit["seconds"] = round(time.monotonic() - t0, 1)
+    card_path = model.with_suffix(".json")
+    card = json.loads(card_path.read_text())
+    card["depth_scale"] = scale.to_dict()
+    tmp = card_path.with_name(card_path.name + ".partial")
+    tmp.write_text(json.dumps(card, indent=2, default=str) + "\n")
+    tmp.replace(card_path)
+    f = scale.fit
+    sys.stdout.write(f"wrote depth_scale into {card_path} ({f['samples']} true positives of "
+                     f"{f['images']} images; log-ratio std {f['log_ratio_std_before']:.4f} -> "
+                     f"{f['log_ratio_std_after']:.4f}; {f['seconds']:.0f} s)\n")
     return 0
 
 
@@ -489,6 +535,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="an egovip dataset: also fit the spine length from the headset height")
     tbp.set_defaults(func=_cmd_train_bone_prior)
 
+    tds = trsub.add_parser("depth-scale", help="the detector's wearer-scale depth correction "
+                           "from the headset height (written into the model card)")
+    tds.add_argument("--data", required=True, metavar="DIR", help="a folder from egovip dataset")
+    tds.add_argument("--model", required=True, metavar="MODEL.onnx")
+    tds.add_argument("--split", default="train", choices=["train", "val"],
+                     help="fit on this split (never the test split)")
+    tds.add_argument("--image-step", type=int, default=4, metavar="N", help="every N-th image")
+    tds.add_argument("--threads", type=int, default=2)
+    tds.set_defaults(func=_cmd_train_depth_scale)
+
     td = trsub.add_parser("detector", help="train the joint detector (paper 4.2)")
     td.add_argument("--data", required=True, metavar="DIR", help="a folder from egovip dataset")
     td.add_argument("--out", required=True, metavar="DIR", help="run folder (checkpoints, logs)")
@@ -559,6 +615,11 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--gt-px-noise", type=float, default=0.0)
     de.add_argument("--gt-depth-noise", type=float, default=0.0)
     de.add_argument("--seed", type=int, default=0)
+    de.add_argument("--floor-z", type=float, default=0.0, metavar="Z",
+                    help="floor height in the world, for the stature cue of the wearer-scale "
+                    "depth correction (default 0, the synthetic world's)")
+    de.add_argument("--no-depth-scale", action="store_true",
+                    help="the network's ranges without the wearer-scale correction")
     de.set_defaults(func=_cmd_detect)
 
     rc = sub.add_parser("reconstruct", help="reconstruct a capture (paper 4.2-4.6, or a baseline)")
@@ -594,9 +655,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="score a result (egovip reconstruct) or detections "
                         "(egovip detect) against a capture's ground truth")
-    ev.add_argument("capture", metavar="CAPTURE")
-    ev.add_argument("result", metavar="RESULT.npz|DET.npz")
+    ev.add_argument("capture", metavar="CAPTURE|DATASET_DIR",
+                    help="a capture, or a training set (egovip dataset) to score a detector on "
+                    "one of its splits")
+    ev.add_argument("result", metavar="RESULT.npz|DET.npz|MODEL.onnx")
     ev.add_argument("--json", action="store_true", help="one JSON object (DESIGN.md)")
+    ev.add_argument("--split", default="test", choices=["train", "val", "test"],
+                    help="with DATASET_DIR: the split to score (default: test, held out)")
+    ev.add_argument("--max-images", type=int, default=None, metavar="N",
+                    help="with DATASET_DIR: an evenly spaced subset of N images")
+    ev.add_argument("--threads", type=int, default=2, help="with DATASET_DIR: detector threads")
+    ev.add_argument("--no-depth-scale", action="store_true",
+                    help="with DATASET_DIR: score the ranges without the wearer-scale correction")
     ev.set_defaults(func=_cmd_eval)
 
     b = sub.add_parser("body", help="the anny body model")

@@ -37,7 +37,6 @@ import dataclasses
 import json
 import logging
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +59,7 @@ from egovip.fusion.orient_data import (
     OrientFeatureBuilder,
 )
 from egovip.geometry import normalize, quat_wxyz_to_matrix
+from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
 
 log = logging.getLogger(__name__)
 
@@ -123,10 +123,14 @@ class StatureConfig:
     ``ours`` and ``ours8`` only (``hg3d`` stays the paper's baseline)."""
 
     enabled: bool = True
-    min_frames: int = 30
-    """Frames of headset height before the cue is used."""
+    min_frames: int = 1
+    """Frames of headset height before the cue is used (1: chosen on validation data for the
+    detector's depth scale, egovip.vision.depth_scale.WearerHeightConfig)."""
     window: int = 1800
     """Frames kept for the quantile (60 s at 30 fps)."""
+    depth_scale: bool = True
+    """Also give the cue to the detector, whose card's ``depth_scale`` then corrects every
+    range for the wearer's size (egovip.vision.depth_scale) before the multi-view step."""
 
 
 @dataclass(frozen=True)
@@ -435,6 +439,11 @@ class Reconstructor:
         self.report: StepReport | None = None
         self.spine_oracle_m: float | None = None
         """A known spine length (m) for diagnostics (benchmarks/ablate_pipeline.py)."""
+        st = self.config.stature
+        prior = self.fusion.prior
+        self._wearer = WearerHeight(WearerHeightConfig(
+            quantile=prior.head_quantile if prior is not None else 0.9,
+            window=max(st.window, 1), min_frames=max(st.min_frames, 1)))
         self.reset()
 
     # ------------------------------------------------------------------------------ state
@@ -446,7 +455,8 @@ class Reconstructor:
         self.body.reset()
         self.features.reset()
         self.legs.reset()
-        self._head_heights: deque = deque(maxlen=max(self.config.stature.window, 1))
+        self._wearer.reset()
+        self._wearer_height: float | None = None
         if self._orient is not None:
             self._orient.reset()
         self._state: BodyState | None = None
@@ -475,12 +485,14 @@ class Reconstructor:
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         det = frame.detection
+        self._wearer_height = self._update_wearer(frame)
         if det is None:
             if frame.images is None:
                 raise InputError("frame", "needs images or a detection")
             left, right = frame.images
-            det = self.detector.detect_pair(left, right, self.rig.camera("left"),
-                                            self.rig.camera("right"))
+            det = self.detector.detect_pair(
+                left, right, self.rig.camera("left"), self.rig.camera("right"),
+                self._wearer_height if self.config.stature.depth_scale else None)
         timings["detector"] = (time.perf_counter() - t0) * 1e3
         visible = np.asarray(det.visible, bool)
         if self.method == "hg3d":
@@ -556,20 +568,24 @@ class Reconstructor:
         self.report = StepReport(det, mv, imu_res, upper, timings, latency, float(frame.t))
         return state
 
+    def _update_wearer(self, frame: Frame) -> float | None:
+        """This frame's stature cue: the running quantile of the headset height over the
+        floor (None for hg3d, without a floor, or before ``StatureConfig.min_frames``)."""
+        cfg, floor_z = self.config.stature, self.config.floor.floor_z
+        if self.method == "hg3d" or not cfg.enabled or floor_z is None:
+            return None  # the paper's visual-only baseline stays as it was
+        return self._wearer.step(float(frame.T_world_head[2, 3]) - floor_z)
+
     def _spine_target(self, frame: Frame) -> float | None:
         """The spine length the hips are pulled to (``MultiViewFusion.spine_target_m``)."""
-        cfg, floor_z = self.config.stature, self.config.floor.floor_z
         prior = self.fusion.prior
-        if self.method == "hg3d":  # the paper's visual-only baseline stays as it was
+        if self.method == "hg3d":
             return None
-        if cfg.enabled and floor_z is not None:
-            self._head_heights.append(float(frame.T_world_head[2, 3]) - floor_z)
         if self.spine_oracle_m is not None:
             return float(self.spine_oracle_m)
-        if (not cfg.enabled or prior is None or prior.spine_from_head is None
-                or len(self._head_heights) < cfg.min_frames):
+        H = self._wearer_height
+        if H is None or prior is None or prior.spine_from_head is None:
             return None
-        H = float(np.quantile(np.asarray(self._head_heights), prior.head_quantile))
         return prior.spine_from_head_height(H)
 
     # ------------------------------------------------------------------------------ a capture

@@ -125,10 +125,11 @@ def read_rgb(path: Path) -> np.ndarray:
 
 
 def load_split_labels(root: Path, split: str) -> dict[str, np.ndarray]:
-    """All labels of one split: ``path`` (N,) image files plus px, depth, inv_depth, code."""
+    """All labels of one split: ``path`` (N,) image files plus px, depth, inv_depth, code,
+    and ``frame`` (each image's frame in its sequence) when every labels file has it."""
     folder = root / "detector" / split
     files = sorted(p for p in folder.glob("*/labels.npz") if not p.parent.name.endswith(".partial"))
-    rows: dict[str, list] = {k: [] for k in ("path", *LABEL_FIELDS[1:])}
+    rows: dict[str, list] = {k: [] for k in ("path", *LABEL_FIELDS[1:], "frame")}
     for f in files:
         try:
             with np.load(f, allow_pickle=False) as z:
@@ -143,6 +144,9 @@ def load_split_labels(root: Path, split: str) -> dict[str, np.ndarray]:
                 rows["path"] += [str(f.parent / name) for name in z["image"]]
                 for k in LABEL_FIELDS[1:]:
                     rows[k].append(z[k])
+                # optional: the sequence frame of each image (the stature cue needs it)
+                rows["frame"].append(z["frame"] if "frame" in z.files and z["frame"].shape == (n,)
+                                     else None)
         except InputError:
             raise
         except Exception as e:
@@ -154,6 +158,8 @@ def load_split_labels(root: Path, split: str) -> dict[str, np.ndarray]:
     out = {"path": np.array(rows["path"])}
     for k in LABEL_FIELDS[1:]:
         out[k] = np.concatenate(rows[k])
+    if all(f is not None for f in rows["frame"]):
+        out["frame"] = np.concatenate(rows["frame"]).astype(int)
     if out["code"].min() < 0 or out["code"].max() > 2:
         raise InputError(folder, "visibility codes must be 0, 1 or 2")
     return out

@@ -67,6 +67,8 @@ class StereoDetection:
         visible: (2, K) bool, conf > threshold (always True for a detector without visibility).
         p_head: (2, K, 3) back-projected 3D points in the headset frame, metres.
         latency_ms: wall time of the detection (preprocessing, network, back-projection).
+        depth_factor: (2, K) the wearer-scale factors already applied to ``depth``
+            (:mod:`egovip.vision.depth_scale`; ones when none was).
     """
 
     px: np.ndarray
@@ -75,6 +77,7 @@ class StereoDetection:
     visible: np.ndarray
     p_head: np.ndarray
     latency_ms: float
+    depth_factor: np.ndarray | None = None
 
 
 @dataclass
@@ -89,6 +92,7 @@ class Detections:
     p_head: np.ndarray  # (T, 2, K, 3)
     latency_ms: np.ndarray  # (T,)
     detector: str
+    depth_factor: np.ndarray | None = None  # (T, 2, K) wearer-scale factors applied; None: ones
 
     @property
     def n_frames(self) -> int:
@@ -96,7 +100,8 @@ class Detections:
 
     def frame(self, t: int) -> StereoDetection:
         return StereoDetection(self.px[t], self.depth[t], self.conf[t], self.visible[t],
-                               self.p_head[t], float(self.latency_ms[t]))
+                               self.p_head[t], float(self.latency_ms[t]),
+                               None if self.depth_factor is None else self.depth_factor[t])
 
     @classmethod
     def stack(cls, frames: list[StereoDetection], detector: str) -> Detections:
@@ -108,7 +113,9 @@ class Detections:
             px=np.stack([f.px for f in frames]), depth=np.stack([f.depth for f in frames]),
             conf=np.stack([f.conf for f in frames]), visible=np.stack([f.visible for f in frames]),
             p_head=np.stack([f.p_head for f in frames]),
-            latency_ms=np.array([f.latency_ms for f in frames], dtype=float), detector=detector)
+            latency_ms=np.array([f.latency_ms for f in frames], dtype=float), detector=detector,
+            depth_factor=np.stack([np.ones((2, K)) if f.depth_factor is None else f.depth_factor
+                                   for f in frames]))
 
 
 DETECTION_SHAPES = {"px": (2, sk.K, 2), "depth": (2, sk.K), "conf": (2, sk.K),
@@ -126,6 +133,9 @@ def save_detections(path: str | Path, det: Detections) -> Path:
                         conf=det.conf.astype(np.float32), visible=det.visible.astype(bool),
                         p_head=det.p_head.astype(np.float32),
                         latency_ms=det.latency_ms.astype(np.float32),
+                        depth_factor=(np.ones(det.depth.shape, np.float32)
+                                      if det.depth_factor is None
+                                      else det.depth_factor.astype(np.float32)),
                         detector=np.array(det.detector))
     tmp.replace(path)
     return path
@@ -144,11 +154,17 @@ def load_detections(path: str | Path) -> Detections:
             raise InputError(path, f"'{k}' has shape {arrays[k].shape}, expected {(T, *shape)}")
         if k != "visible" and not np.all(np.isfinite(arrays[k])):
             raise InputError(path, f"'{k}' holds NaN or infinity")
+    factor = None  # optional: files written before the wearer-scale correction lack it
+    if "depth_factor" in arrays:
+        factor = arrays["depth_factor"].astype(float)
+        if factor.shape != (T, 2, sk.K) or not np.all(np.isfinite(factor) & (factor > 0)):
+            raise InputError(path, f"'depth_factor' must be positive finite numbers of shape "
+                             f"{(T, 2, sk.K)}, got {factor.shape}")
     return Detections(
         px=arrays["px"].astype(float), depth=arrays["depth"].astype(float),
         conf=arrays["conf"].astype(float), visible=arrays["visible"].astype(bool),
         p_head=arrays["p_head"].astype(float), latency_ms=arrays["latency_ms"].astype(float),
-        detector=str(arrays["detector"]))
+        detector=str(arrays["detector"]), depth_factor=factor)
 
 
 def back_project(px: np.ndarray, depth: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
@@ -192,6 +208,12 @@ class Detector:
         self.variant = card.get("variant", "ours")
         self.threshold = float(card.get("conf_threshold", 0.05) if threshold is None else threshold)
         self.train_camera = FisheyeCamera.from_dict(card["camera"], f"{name} model card", "camera")
+        self.depth_scale = None
+        """The wearer-scale correction of the card (egovip.vision.depth_scale), or None."""
+        if card.get("depth_scale") is not None:
+            from egovip.vision.depth_scale import DepthScale
+
+            self.depth_scale = DepthScale.from_dict(card["depth_scale"], f"{name} model card")
         self._checked: set[int] = set()
 
     @classmethod
@@ -259,9 +281,13 @@ class Detector:
             rgb = cv2.resize(rgb, (self.input_size, self.input_size), interpolation=cv2.INTER_AREA)
         return normalise_image(rgb)
 
-    def detect_pair(self, left_rgb: np.ndarray, right_rgb: np.ndarray, cam_left, cam_right
-                    ) -> StereoDetection:
-        """Detect the joints in a stereo pair of uint8 RGB images (H, W, 3), one batch of 2."""
+    def detect_pair(self, left_rgb: np.ndarray, right_rgb: np.ndarray, cam_left, cam_right,
+                    wearer_height: float | None = None) -> StereoDetection:
+        """Detect the joints in a stereo pair of uint8 RGB images (H, W, 3), one batch of 2.
+
+        ``wearer_height``: the stature cue (m, :class:`egovip.vision.depth_scale.WearerHeight`);
+        with it, and a ``depth_scale`` in the model card, the ranges get the wearer-scale
+        correction (recorded in ``depth_factor``)."""
         from egovip.vision.data import resize_pixels
 
         t0 = time.perf_counter()
@@ -274,6 +300,10 @@ class Detector:
         batch = np.stack([self.preprocess(left_rgb),
                           self.preprocess(np.ascontiguousarray(right_rgb[:, ::-1]))])
         px_in, conf, depth = self.run(batch)
+        factor = np.ones((2, sk.K))
+        if self.depth_scale is not None and wearer_height is not None:
+            factor[:] = self.depth_scale.factor(wearer_height)  # network (left-camera) order
+        depth = depth * factor
         px = np.empty((2, sk.K, 2))
         for v, cam in enumerate((cam_left, cam_right)):
             px[v] = resize_pixels(px_in[v], self.input_size, cam.width)
@@ -281,6 +311,7 @@ class Detector:
         px[1, :, 0] = cam_right.width - 1 - px[1, :, 0]
         perm = sk.JOINT13_MIRROR
         px[1], conf[1], depth[1] = px[1][perm], conf[1][perm], depth[1][perm]
+        factor[1] = factor[1][perm]
         conf, depth = conf.astype(float), depth.astype(float)
         if self.variant == "hg3d":
             visible = np.ones((2, sk.K), bool)
@@ -289,13 +320,14 @@ class Detector:
         p_head = np.stack([back_project(px[v], depth[v], cam)[1]
                            for v, cam in enumerate((cam_left, cam_right))])
         return StereoDetection(px=px, depth=depth, conf=conf, visible=visible, p_head=p_head,
-                               latency_ms=(time.perf_counter() - t0) * 1e3)
+                               latency_ms=(time.perf_counter() - t0) * 1e3, depth_factor=factor)
 
-    def detect_frame(self, capture, t: int) -> StereoDetection:
+    def detect_frame(self, capture, t: int, wearer_height: float | None = None
+                     ) -> StereoDetection:
         """Frame t of a capture (its images are BGR on disk)."""
         imgs = [np.ascontiguousarray(capture.image(v, t)[..., ::-1]) for v in VIEWS]
         return self.detect_pair(imgs[0], imgs[1], capture.rig.camera("left"),
-                                capture.rig.camera("right"))
+                                capture.rig.camera("right"), wearer_height)
 
 
 @dataclass(frozen=True)
@@ -343,11 +375,24 @@ class GroundTruthDetector:
                                p_head=p_head, latency_ms=(time.perf_counter() - t0) * 1e3)
 
 
-def detect_capture(capture, detector: FrameDetector, progress: bool = True) -> Detections:
-    """Run ``detector`` on every frame of ``capture`` (``egovip detect``)."""
+def detect_capture(capture, detector: FrameDetector, progress: bool = True,
+                   floor_z: float | None = 0.0) -> Detections:
+    """Run ``detector`` on every frame of ``capture`` (``egovip detect``). A detector with a
+    wearer-scale correction (``depth_scale`` in its card) gets, at each frame, the online
+    stature cue from the capture's VSLAM headset heights over the floor at ``floor_z`` so far
+    (as the Reconstructor computes it); ``floor_z`` None switches the correction off."""
     from tqdm import tqdm
 
-    frames = [detector.detect_frame(capture, t)
-              for t in tqdm(range(capture.n_frames), desc=f"detect {detector.name}", unit="frame",
-                            disable=not progress, leave=False)]
+    scale = getattr(detector, "depth_scale", None)
+    heights: list = [None] * capture.n_frames
+    if scale is not None and floor_z is not None:
+        from egovip.vision.depth_scale import WearerHeight
+
+        heights = WearerHeight(scale.wearer).series(
+            np.asarray(capture.T_world_head)[:, 2, 3] - floor_z)
+    frames = []
+    for t in tqdm(range(capture.n_frames), desc=f"detect {detector.name}", unit="frame",
+                  disable=not progress, leave=False):
+        frames.append(detector.detect_frame(capture, t, heights[t]) if scale is not None
+                      else detector.detect_frame(capture, t))
     return Detections.stack(frames, detector.name)

@@ -143,6 +143,13 @@ def evaluate_detections_pooled(pairs, name: str | None = None) -> DetectorScores
         raise InputError("detections", "nothing to score")
     parts = [_arrays(c, d) for c, d in pairs]
     a = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return score_arrays(a, name or pairs[0][1].detector)
+
+
+def score_arrays(a: dict[str, np.ndarray], name: str) -> DetectorScores:
+    """The scores of error arrays (frames, views, K): ``err3`` (cm), ``err2`` (px), ``errd``
+    (cm), ``code`` (visibility codes), ``visible`` (reported), and ``latency`` (ms, any
+    length)."""
     err3, err2, errd, code, visible = a["err3"], a["err2"], a["errd"], a["code"], a["visible"]
     true_vis = code == 0
     tp = true_vis & visible
@@ -162,8 +169,73 @@ def evaluate_detections_pooled(pairs, name: str | None = None) -> DetectorScores
     occ_all, out_all = code == 1, code == 2
     reported = {"occluded": float(visible[occ_all].mean()) if occ_all.any() else None,
                 "outside": float(visible[out_all].mean()) if out_all.any() else None}
-    return DetectorScores(detector=name or pairs[0][1].detector, frames=int(len(code)),
+    return DetectorScores(detector=name, frames=int(len(code)),
                           per_joint=per_joint, latency_ms=latency,
                           occluded_all_3d_cm=_stats(err3[occ_all]),
                           outside_all_3d_cm=_stats(err3[out_all]), reported_visible=reported,
                           **total)
+
+
+def evaluate_on_split(root, model, split: str = "test", threads: int = 2, batch: int = 16,
+                      max_images: int | None = None, progress: bool = True,
+                      depth_scale: bool = True) -> DetectorScores:
+    """Score an ONNX detector on one split of a training set (``egovip eval DATASET_DIR
+    MODEL.onnx --split test``): the held-out images of ``egovip dataset``, every one a
+    left-camera sample (the right views are stored flipped with mirrored labels, paper 4.2),
+    scored exactly as a capture's views (``frames`` counts images, one view each).
+    ``max_images`` takes an evenly spaced subset. With ``depth_scale`` and a card that has
+    one, the ranges get the wearer-scale correction with the online stature cue of each
+    image's sequence at its frame (egovip.vision.depth_scale), as at run time."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from egovip.vision.data import dataset_camera, load_split_labels, read_rgb, resize_pixels
+    from egovip.vision.detector import Detector
+
+    root = Path(root)
+    det = model if isinstance(model, Detector) else Detector.from_file(model, threads=threads)
+    camera = dataset_camera(root)
+    labels = load_split_labels(root, split)
+    n = len(labels["path"])
+    if n == 0:
+        raise InputError(root / "detector" / split, f"no images in split {split!r}")
+    idx = np.arange(n)
+    if max_images is not None and max_images < n:
+        idx = np.unique(np.linspace(0, n - 1, max_images).round().astype(int))
+    heights = np.full(n, np.nan)
+    scale = det.depth_scale if depth_scale else None
+    if scale is not None:
+        from egovip.vision.depth_scale import split_wearer_heights
+
+        if "frame" not in labels:
+            raise InputError(root / "detector" / split, "labels without 'frame': rebuild the "
+                             "dataset, or score without the depth scale")
+        heights = split_wearer_heights(root, split, labels["path"], labels["frame"],
+                                       scale.wearer)
+    err3, err2, errd, vis = [], [], [], []
+    for start in tqdm(range(0, len(idx), batch), desc=f"eval {split}", unit="batch",
+                      disable=not progress):
+        rows = idx[start:start + batch]
+        images = np.stack([det.preprocess(read_rgb(Path(labels["path"][i]))) for i in rows])
+        px_in, conf, depth = det.run(images)
+        if scale is not None:
+            depth = depth * np.stack([scale.factor(None if np.isnan(h) else h)
+                                      for h in heights[rows]])
+        px = resize_pixels(px_in, det.input_size, camera.width)
+        px_gt, d_gt = labels["px"][rows].astype(float), labels["depth"][rows].astype(float)
+        p = back_project(px, depth, camera)[0]
+        p_gt = back_project(np.nan_to_num(px_gt), d_gt, camera)[0]
+        err3.append(np.linalg.norm(p - p_gt, axis=-1) * 100.0)
+        err2.append(np.linalg.norm(px - px_gt, axis=-1))
+        errd.append(np.abs(depth - d_gt) * 100.0)
+        vis.append(np.ones_like(conf, bool) if det.variant == "hg3d" else conf > det.threshold)
+    code = labels["code"][idx]
+    outside = code == 2  # no true pixel: no error
+    a = {k: np.concatenate(v)[:, None] for k, v in
+         (("err3", err3), ("err2", err2), ("errd", errd), ("visible", vis))}
+    for k in ("err3", "err2"):
+        a[k][outside[:, None]] = np.nan
+    a["code"] = code[:, None]
+    a["latency"] = np.zeros(0)
+    return score_arrays(a, f"{det.name} on {root.name}/{split}")
