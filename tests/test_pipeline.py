@@ -284,3 +284,27 @@ def test_stature_cue_pulls_hips_that_are_too_near_back(cap8, gt_det):
         err[on] = np.linalg.norm(res.joints[late][:, hips] - cap8.groundtruth["joints"][late][:, hips],
                                  axis=-1).mean()
     assert err[True] < 0.75 * err[False], err
+
+
+def test_online_detector_gets_the_same_wearer_scale_as_egovip_detect(cap8):
+    """The Reconstructor running the shipped detector on the images gives every frame the
+    stature cue ``detect_capture`` gives it (one rule, egovip.vision.depth_scale): the same
+    ranges, with the wearer-scale factors applied."""
+    from egovip.pipeline import default_detector_path
+    from egovip.vision.detector import Detector
+
+    det = Detector.from_file(default_detector_path("ours"))
+    assert det.depth_scale is not None  # the shipped card carries it
+    T = 12
+    sub = dataclasses.replace(cap8, meta={**cap8.meta, "frames": T}, t=cap8.t[:T],
+                              T_world_head=cap8.T_world_head[:T])
+    offline = detect_capture(sub, det, progress=False)
+    rec = Reconstructor(cap8.rig, _config("ours"), fps=cap8.fps)
+    for i in range(T):
+        rec.step(frame_from_capture(cap8, i))
+        d = rec.report.detection
+        np.testing.assert_allclose(d.depth, offline.depth[i], rtol=1e-6)
+        np.testing.assert_allclose(d.depth_factor, offline.depth_factor[i], rtol=1e-9)
+    assert np.abs(offline.depth_factor - 1).max() > 0.01
+    plain = detect_capture(sub, det, progress=False, floor_z=None)
+    np.testing.assert_allclose(offline.depth, plain.depth * offline.depth_factor, rtol=1e-6)
