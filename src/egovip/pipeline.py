@@ -490,9 +490,12 @@ class Reconstructor:
             if frame.images is None:
                 raise InputError("frame", "needs images or a detection")
             left, right = frame.images
-            det = self.detector.detect_pair(
-                left, right, self.rig.camera("left"), self.rig.camera("right"),
-                self._wearer_height if self.config.stature.depth_scale else None)
+            cams = (self.rig.camera("left"), self.rig.camera("right"))
+            if self.config.stature.depth_scale and getattr(self.detector, "depth_scale", None):
+                det = self.detector.detect_pair(left, right, *cams,
+                                                wearer_height=self._wearer_height)
+            else:  # any object with detect_pair(left, right, cam_left, cam_right)
+                det = self.detector.detect_pair(left, right, *cams)
         timings["detector"] = (time.perf_counter() - t0) * 1e3
         visible = np.asarray(det.visible, bool)
         if self.method == "hg3d":
