@@ -664,7 +664,7 @@ def test_depth_scale_fit_recovers_a_known_bias_and_removes_it(peaked_onnx, datas
             rows = {"px": [], "depth": [], "code": []}
             for name in names:
                 shutil.copy(src / name, dst / name)
-                px_in, conf, depth = det.run(det.preprocess(read_rgb(dst / name))[None])
+                px_in, _, depth = det.run(det.preprocess(read_rgb(dst / name))[None])
                 rows["px"].append(resize_pixels(px_in[0], det.input_size, cam.width))
                 rows["depth"].append(depth[0] * np.exp(-(a_true + b_true * H)))
                 rows["code"].append(np.zeros(sk.K, np.int8))  # every joint visible
@@ -705,3 +705,6 @@ def test_depth_scale_fit_recovers_a_known_bias_and_removes_it(peaked_onnx, datas
         DepthScale.from_dict({"intercept": [0.0] * sk.K}, "card")
     with pytest.raises(InputError, match="too few"):
         fit_depth_scale(root, det, "train", image_step=1, min_samples=10**6, progress=False)
+    np.savez(root / "sequences" / "train" / "tall.npz", head_vslam=np.eye(4)[None])
+    with pytest.raises(InputError, match="stale or mismatched"):  # a sequence too short
+        fit_depth_scale(root, det, "train", image_step=1, min_samples=4, progress=False)

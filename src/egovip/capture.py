@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from egovip import skeleton as sk
-from egovip.errors import InputError, load_npz
+from egovip.errors import InputError, load_json, load_npz
 
 FORMAT = "egovip-capture"
 VERSION = 1
@@ -133,10 +133,9 @@ def load(folder: str | Path) -> Capture:
     meta_path = folder / "capture.json"
     if not meta_path.exists():
         raise InputError(meta_path, "file not found (not a capture folder?)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(meta_path, f"invalid JSON: {e.msg}", line=e.lineno) from None
+    meta = load_json(meta_path, "capture.json")
+    if not isinstance(meta, dict):
+        raise InputError(meta_path, "must be a JSON object")
     for key in ("format", "version", "fps", "frames", "rig"):
         if key not in meta:
             raise InputError(meta_path, f"missing field '{key}'")

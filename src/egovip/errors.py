@@ -39,6 +39,20 @@ def require_file(path: str | Path, what: str = "file") -> Path:
     return p
 
 
+def load_json(path: str | Path, what: str = "file"):
+    """The parsed JSON of a text file, or InputError naming it: ``<what> not found``, ``<what>
+    is not a file``, ``not a text file`` or ``invalid JSON: <reason>`` (with the line)."""
+    import json
+
+    p = require_file(path, what)
+    try:
+        return json.loads(p.read_text())
+    except UnicodeDecodeError:
+        raise InputError(p, "not a text file (cannot decode it)") from None
+    except json.JSONDecodeError as e:
+        raise InputError(p, f"invalid JSON: {e.msg}", line=e.lineno) from None
+
+
 def require_finite(array, source: str | Path, name: str):
     """Raise an InputError if ``array`` holds NaN or infinity."""
     import numpy as np

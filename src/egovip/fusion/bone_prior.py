@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from egovip import skeleton as sk
-from egovip.errors import InputError
+from egovip.errors import InputError, load_json
 
 log = logging.getLogger(__name__)
 
@@ -115,13 +115,7 @@ class BoneLengthPrior:
     @classmethod
     def from_file(cls, path: str | Path) -> BoneLengthPrior:
         path = Path(path)
-        if not path.is_file():
-            raise InputError(path, "bone length prior not found (make one with egovip train "
-                             "bone-prior)")
-        try:
-            d = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(path, f"invalid JSON: {e.msg}", line=e.lineno) from None
+        d = load_json(path, "bone length prior (make one with egovip train bone-prior)")
         if not isinstance(d, dict) or d.get("format") != PRIOR_FORMAT:
             raise InputError(path, f"not a bone length prior (format {PRIOR_FORMAT!r})")
         if d.get("bones") != list(sk.BONES):

@@ -20,7 +20,6 @@ automatically from the file's joint names, or from a user mapping: a JSON object
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from egovip import skeleton as sk
-from egovip.errors import InputError, require_file
+from egovip.errors import InputError, load_json, require_file
 
 log = logging.getLogger(__name__)
 
@@ -263,13 +262,7 @@ def _resolve_preset(preset: Preset, names: list[str], skip: set[str]):
 def load_mapping_file(path: str | Path) -> dict[str, Point]:
     """Read a user mapping file (JSON, see :func:`check_mapping`)."""
     p = require_file(path, "mapping file")
-    try:
-        data = json.loads(p.read_text())
-    except UnicodeDecodeError:
-        raise InputError(p, "not a text file (cannot decode it)") from None
-    except json.JSONDecodeError as e:
-        raise InputError(p, f"not valid JSON: {e.msg}", e.lineno) from None
-    return check_mapping(data, p)
+    return check_mapping(load_json(p, "mapping file"), p)
 
 
 def check_mapping(data, source: str | Path | None) -> dict[str, Point]:

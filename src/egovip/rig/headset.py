@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from egovip import skeleton as sk
-from egovip.errors import InputError
+from egovip.errors import InputError, load_json
 from egovip.geometry import make_T, matrix_to_quat_wxyz, normalize, rot_x, rot_y
 from egovip.rig.fisheye import (
     FisheyeCamera,
@@ -341,12 +341,7 @@ class Rig:
     def load_json(cls, path: str | Path) -> Rig:
         """Read a rig file, or the ``rig`` block of a ``capture.json``."""
         path = Path(path)
-        if not path.is_file():
-            raise InputError(path, "rig file not found")
-        try:
-            d = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(path, f"not valid JSON ({e.msg})", line=e.lineno) from None
+        d = load_json(path, "rig file")
         if isinstance(d, Mapping) and "rig" in d:
             d = d["rig"]
         return cls.from_dict(d, source=str(path))

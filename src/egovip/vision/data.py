@@ -32,7 +32,6 @@ reproducible whatever the number of loader workers, and a resumed run sees the s
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from dataclasses import dataclass
@@ -43,7 +42,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from egovip import skeleton as sk
-from egovip.errors import InputError
+from egovip.errors import InputError, load_json
 
 log = logging.getLogger(__name__)
 
@@ -172,11 +171,8 @@ def dataset_camera(root: Path):
     manifest = root / "dataset.json"
     if not manifest.is_file():
         raise InputError(manifest, "file not found (not an egovip dataset folder?)")
-    try:
-        meta = json.loads(manifest.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(manifest, f"invalid JSON: {e.msg}", line=e.lineno) from None
-    if "rig" not in meta:
+    meta = load_json(manifest, "dataset manifest")
+    if not isinstance(meta, dict) or "rig" not in meta:
         raise InputError(manifest, "missing field 'rig'")
     try:
         return Rig.from_dict(meta["rig"], source=str(manifest)).camera("left")

@@ -159,7 +159,10 @@ def split_wearer_heights(root: Path, split: str, paths: np.ndarray, frames: np.n
             raise InputError(seq, "missing array 'head_vslam'")
         H = tracker.series(arrays["head_vslam"][:, 2, 3] - floor_z)
         rows = np.flatnonzero(jobs == job)
-        f = np.clip(frames[rows].astype(int), 0, len(H) - 1)
+        f = frames[rows].astype(int)
+        if f.min() < 0 or f.max() >= len(H):
+            raise InputError(seq, f"has {len(H)} frames, but images of {job} are labelled with "
+                             f"frames {f.min()}..{f.max()} (a stale or mismatched dataset)")
         out[rows] = [np.nan if H[i] is None else H[i] for i in f]
     return out
 

@@ -18,7 +18,6 @@ with configurable noise and the true visibility: an oracle for testing the later
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from egovip import skeleton as sk
-from egovip.errors import InputError, load_npz
+from egovip.errors import InputError, load_json, load_npz
 
 log = logging.getLogger(__name__)
 
@@ -227,13 +226,9 @@ class Detector:
         if not path.is_file():
             raise InputError(path, "detector model (.onnx) not found")
         cpath = path.with_suffix(".json")
-        if not cpath.is_file():
-            raise InputError(cpath, "model card not found (it is written beside the .onnx by "
-                             "egovip export)")
-        try:
-            card = json.loads(cpath.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(cpath, f"invalid JSON: {e.msg}", line=e.lineno) from None
+        card = load_json(cpath, "model card (written beside the .onnx by egovip export)")
+        if not isinstance(card, dict):
+            raise InputError(cpath, "the model card must be a JSON object")
         for key in ("input", "camera"):
             if key not in card:
                 raise InputError(cpath, f"missing field '{key}'")

@@ -70,6 +70,8 @@ class DetectorScores:
     occluded_all_3d_cm: dict | None = None
     outside_all_3d_cm: dict | None = None
     reported_visible: dict | None = None
+    views: int = 2
+    """Views per frame: 2 for a capture, 1 for the images of a dataset split."""
 
     def as_dict(self) -> dict:
         return {
@@ -90,7 +92,9 @@ class DetectorScores:
         def f(s: dict, key: str = "mean", digits: int = 2) -> str:
             return "-" if s.get(key) is None else f"{s[key]:.{digits}f}"
 
-        head = (f"detector {self.detector}, {self.frames} frames, 2 views\n"
+        views = "1 view each" if self.views == 1 else f"{self.views} views"
+        head = (f"detector {self.detector}, {self.frames} "
+                f"{'images' if self.views == 1 else 'frames'}, {views}\n"
                 f"{'joint':<12} {'3D cm':>8} {'2D px':>8} {'depth cm':>9} {'occl 3D':>8} "
                 f"{'prec':>6} {'recall':>6} {'F1':>6} {'n vis':>6}")
         rows = [head, "-" * len(head.splitlines()[-1])]
@@ -238,4 +242,6 @@ def evaluate_on_split(root, model, split: str = "test", threads: int = 2, batch:
         a[k][outside[:, None]] = np.nan
     a["code"] = code[:, None]
     a["latency"] = np.zeros(0)
-    return score_arrays(a, f"{det.name} on {root.name}/{split}")
+    scores = score_arrays(a, f"{det.name} on {root.name}/{split}")
+    scores.views = 1
+    return scores
