@@ -56,7 +56,11 @@ def synthetic_arrays(motion: str, seconds: float, seed: int, noise: bool = True)
     vis = np.where((p_root[..., 1] > -0.02) & (p_root[..., 2] > -0.35), 0, 1).astype(np.int8)
     vis = np.stack([vis, np.where(rng.uniform(size=vis.shape) < 0.3, 1, vis)], axis=1)
     vis[:, :, [sk.J[j] for j in sk.TORSO_JOINTS]] = 0
+    T_world_head = np.tile(np.eye(4), (len(joints), 1, 1))
+    T_world_head[:, :3, :3] = m.root_rot
+    T_world_head[:, :3, 3] = joints[:, sk.EXT_JOINTS.index("head")]
     return dict(gt_joints=joints[:, : sk.K], gt_bone_rot=m.bone_rot[:, sk.LIMB_BONE_IDX],
+                gt_T_world_head=T_world_head,
                 gt_visibility=vis, gt_imu_offsets=imu.R_W, imu_quat=imu.quat_wxyz,
                 imu_acc=imu.acc, imu_gyro=imu.gyro, imu_free_acc=imu.free_acc,
                 imu_sites=np.array(sites), fps=FPS)
@@ -85,7 +89,8 @@ def rotate_sequence(seq: od.OrientSequence, R: np.ndarray) -> od.OrientSequence:
     return od.OrientSequence(
         name=seq.name, fps=seq.fps, joints_world=seq.joints_world @ R.T,
         R_world_upper=R @ seq.R_world_upper, visibility=seq.visibility, quat_wxyz=seq.quat_wxyz,
-        acc_sensor=seq.acc_sensor, R_W=R @ seq.R_W, R_bone_sensor=seq.R_bone_sensor)
+        acc_sensor=seq.acc_sensor, R_W=R @ seq.R_W, R_bone_sensor=seq.R_bone_sensor,
+        p_world_head=seq.p_world_head @ R.T)
 
 
 # ----------------------------------------------------------------------------- features
@@ -221,6 +226,47 @@ def test_online_feature_builder_matches_batch(seq):
         fb.step(R_low[0], a_low[0], np.eye(4), d[0], seen[0])
 
 
+def test_body_cues_known_values_invariance_and_online(seq):
+    # Known values: the head moves 1 m/s along world x, the root faces +x (turned 90 deg about z).
+    T = 4
+    p = np.stack([np.array([t / FPS, 0.0, 1.6]) for t in range(T)])
+    R_root = np.tile(geo.rot_z(np.pi / 2), (T, 1, 1))
+    b = od.body_cue_features(p, np.full(T, -0.1), np.full(T, 0.55), R_root, FPS)
+    np.testing.assert_allclose(b[1:, :3], np.tile([0.0, -1.0, 0.0], (T - 1, 1)), atol=1e-9)
+    np.testing.assert_allclose(b[0, :3], 0.0)
+    np.testing.assert_allclose(b[:, 3:], np.tile([-0.1, 0.55], (T, 1)))
+    # The 72 features of eq. 12 do not change when the cues are added (same draws), and the
+    # cues are heading invariant, augmentation on.
+    aug = od.OrientAugmentConfig()
+    f72 = od.sequence_features(seq, aug, np.random.default_rng(5))
+    f77 = od.sequence_features(seq, aug, np.random.default_rng(5), body_cues=True)
+    assert f77.x.shape == (seq.n_frames, 77)
+    np.testing.assert_array_equal(f77.x[:, :72], f72.x)
+    f_rot = od.sequence_features(rotate_sequence(seq, geo.rot_z(0.7)), aug,
+                                 np.random.default_rng(5), body_cues=True)
+    np.testing.assert_allclose(f_rot.x[:, od.BODY_CUES], f77.x[:, od.BODY_CUES], atol=2e-5)
+    # Standing still at the start, the head's drop below the running standing height is 0.
+    clean = od.sequence_features(seq, body_cues=True)
+    assert abs(clean.x[0, 75]) < 1e-9 and 0.4 < clean.x[0, 76] < 0.7
+    # Online builder == batch (clean inputs).
+    from egovip.vision.depth_scale import WearerHeight
+
+    R_low, a_low = od.lower_bone_inputs(seq.quat_wxyz, seq.acc_sensor, seq.R_W, seq.R_bone_sensor)
+    R_r = sk.root_rotation(seq.joints_world)
+    d = od.upper_bone_directions(seq.joints_world)
+    seen = od.upper_bone_seen(seq.visibility)
+    hip = seq.joints_world[:, [sk.J["l_hip"], sk.J["r_hip"]], 2].mean(1)
+    fb, wh = od.OrientFeatureBuilder(seq.fps, body_cues=True), WearerHeight()
+    xs = []
+    for t in range(seq.n_frames):
+        H = wh.step(seq.p_world_head[t, 2])
+        xs.append(fb.step(R_low[t], a_low[t], R_r[t], d[t], seen[t], seq.p_world_head[t],
+                          seq.p_world_head[t, 2] - H, hip[t] / H))
+    np.testing.assert_allclose(np.stack(xs), clean.x, atol=1e-5)
+    with pytest.raises(InputError, match="head_drop_m"):
+        fb.step(R_low[0], a_low[0], R_r[0], d[0], seen[0], seq.p_world_head[0], None, 0.5)
+
+
 # ----------------------------------------------------------------------------- network, loss
 
 
@@ -308,6 +354,26 @@ def test_onnx_equals_torch_and_step_equals_batch(tmp_path, seq):
     assert np.abs(np.linalg.det(R_step) - 1).max() < 1e-9
     with pytest.raises(InputError, match="features"):
         net.step(np.zeros(71), np.eye(3))
+    assert not net.body_cues and net.n_features == 72
+
+
+def test_body_cue_network_onnx(tmp_path, seq):
+    torch.manual_seed(0)
+    model = OrientTransformer(OrientNetConfig(d_model=16, n_heads=2, n_layers=1, d_ff=32,
+                                              body_cues=True)).eval()
+    net = OrientationNetwork.from_file(export_onnx(model, tmp_path / "cues.onnx"))
+    assert net.body_cues and net.n_features == 77
+    f = od.sequence_features(seq, body_cues=True)
+    windows = f.x[od.window_indices(seq.n_frames)]
+    with torch.no_grad():
+        ref = model(torch.from_numpy(windows)).numpy()
+    assert np.abs(net.predict_root(windows) - ref).max() < 1e-4
+    # The cues matter: zeroing them changes the output.
+    w0 = windows.copy()
+    w0[..., od.BODY_CUES] = 0.0
+    assert np.abs(net.predict_root(w0) - ref).max() > 1e-4
+    with pytest.raises(InputError, match=r"\(77,\)"):
+        net.step(f.x[0, :72], np.eye(3))
 
 
 # ----------------------------------------------------------------------------- training
@@ -379,3 +445,56 @@ def test_bad_input(tmp_path, seq_arrays):
         OrientationNetwork.from_file(tmp_path / "junk.onnx")
     with pytest.raises(InputError, match="no training sequences"):
         train_orient(tmp_path, tmp_path / "out", OrientTrainConfig(epochs=1))
+
+
+def test_augment_file(tmp_path, seq_arrays):
+    from egovip.fusion.orient_train import load_augment_config
+
+    good = tmp_path / "aug.json"
+    good.write_text(json.dumps({"offset_error_deg": 14, "dir_noise_deg": [2, 5]}))
+    aug = load_augment_config(good)
+    assert aug.offset_error_deg == 14.0 and aug.dir_noise_deg == (2.0, 5.0)
+    assert aug.root_bias_deg == od.OrientAugmentConfig().root_bias_deg  # the rest: defaults
+    for text, msg in (('{"offset_err": 3}', "unknown field.*offset_err"),
+                      ('{"offset_error_deg": "big"}', "offset_error_deg"),
+                      ('{"dir_noise_deg": [1]}', "dir_noise_deg"),
+                      ("[1, 2]", "JSON object"), ("{", "invalid JSON")):
+        (tmp_path / "bad.json").write_text(text)
+        with pytest.raises(InputError, match=msg):
+            load_augment_config(tmp_path / "bad.json")
+    # A sequence without a headset track cannot give body cues.
+    bad = {k: v for k, v in seq_arrays.items() if k != "gt_T_world_head"}
+    write_seq(tmp_path / "nohead.npz", bad)
+    s = od.load_orient_sequence(tmp_path / "nohead.npz")
+    assert s.p_world_head is None
+    with pytest.raises(InputError, match="headset track"):
+        od.sequence_features(s, body_cues=True)
+
+
+def test_ensemble_of_runs_is_the_mean_of_its_members(tmp_path, tiny_dataset):
+    from egovip.fusion.orient_train import ensemble_orient
+
+    runs = []
+    for seed in (0, 1):
+        cfg = OrientTrainConfig(epochs=2, batch_size=32, warmup_steps=2, window_fraction=0.5,
+                                seed=seed, net=OrientNetConfig(d_model=16, n_heads=2,
+                                                               n_layers=1, d_ff=32))
+        train_orient(tiny_dataset, tmp_path / f"run{seed}", cfg, command=f"pytest seed {seed}")
+        runs.append(tmp_path / f"run{seed}")
+    res = ensemble_orient(runs, tiny_dataset, tmp_path / "ens", command="pytest ensemble")
+    ens = OrientationNetwork.from_file(res.onnx_path)
+    members = [OrientationNetwork.from_file(r / "orient_net.onnx") for r in runs]
+    seq = od.load_split(tiny_dataset, "val")[0]
+    f = od.sequence_features(seq, od.OrientAugmentConfig(), np.random.default_rng(0))
+    w = f.x[od.window_indices(seq.n_frames)]
+    mean = np.mean([m.predict_root(w) for m in members], axis=0)
+    assert np.abs(ens.predict_root(w) - mean).max() < 1e-4
+    # The two members differ (else the test could not tell a mean from a copy).
+    assert np.abs(members[0].predict_root(w) - members[1].predict_root(w)).max() > 1e-3
+    card = res.card_path.read_text()
+    assert "pytest seed 0" in card and "pytest seed 1" in card and "pytest ensemble" in card
+    assert res.metrics["val"]["net"]["rot_deg"]["all"]["mean"] is not None
+    with pytest.raises(InputError, match="at least 2"):
+        ensemble_orient(runs[:1], tiny_dataset, tmp_path / "one")
+    with pytest.raises(InputError, match="config.json"):
+        ensemble_orient([runs[0], tmp_path / "nothing"], tiny_dataset, tmp_path / "bad")

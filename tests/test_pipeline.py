@@ -308,3 +308,47 @@ def test_online_detector_gets_the_same_wearer_scale_as_egovip_detect(cap8):
     assert np.abs(offline.depth_factor - 1).max() > 0.01
     plain = detect_capture(sub, det, progress=False, floor_z=None)
     np.testing.assert_allclose(offline.depth, plain.depth * offline.depth_factor, rtol=1e-6)
+
+
+def test_body_cue_network_gets_the_headset_and_hip_cues_online(cap8, gt_det, tmp_path):
+    """A network trained with body cues (77 features) gets, every frame, the headset velocity in
+    the root frame, its drop below the running standing height and the fused hips' height over
+    that height; online == offline; without a floor it is refused."""
+    import torch
+
+    from egovip.fusion.orient_net import OrientNetConfig, OrientTransformer, export_onnx
+    from egovip.pipeline import FloorConfig
+    from egovip.vision.depth_scale import WearerHeight
+
+    torch.manual_seed(0)
+    model = OrientTransformer(OrientNetConfig(d_model=16, n_heads=2, n_layers=1, d_ff=32,
+                                              body_cues=True))
+    path = str(export_onnx(model, tmp_path / "cues.onnx", metadata={"fps": cap8.fps}))
+    with pytest.raises(InputError, match="floor"):
+        Reconstructor(cap8.rig, _config("ours", orient_net=path, floor=FloorConfig(floor_z=None)))
+    rec = Reconstructor(cap8.rig, _config("ours", orient_net=path), fps=cap8.fps)
+    seen_x, roots, hips = [], [], []
+    step = rec._orient.step
+
+    def spy(x, R_root):
+        seen_x.append(np.array(x))
+        roots.append(np.array(R_root))
+        return step(x, R_root)
+
+    rec._orient.step = spy
+    offline = rec.run(cap8, detections=gt_det, progress=False,
+                      on_frame=lambda i, s, r: hips.append(
+                          r.multiview.joints_world[[sk.J["l_hip"], sk.J["r_hip"]], 2].mean()))
+    x = np.stack(seen_x)
+    assert x.shape == (cap8.n_frames, 77)
+    p = cap8.T_world_head[:, :3, 3]
+    v = np.diff(p, axis=0) * cap8.fps
+    np.testing.assert_allclose(x[1:, 72:75], np.einsum("tji,tj->ti", np.stack(roots)[1:], v),
+                               atol=1e-6)
+    H = np.array(WearerHeight().series(p[:, 2]))
+    np.testing.assert_allclose(x[:, 75], p[:, 2] - H, atol=1e-9)
+    np.testing.assert_allclose(x[:, 76], np.array(hips) / H, atol=1e-9)
+    online = Reconstructor(cap8.rig, _config("ours", orient_net=path), fps=cap8.fps)
+    for i in range(cap8.n_frames):
+        state = online.step(frame_from_capture(cap8, i, gt_det.frame(i)))
+        np.testing.assert_array_equal(state.bone_rot, offline.bone_rot[i])

@@ -307,6 +307,12 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------- training
+def _cmd_ensemble_orient(args: argparse.Namespace) -> int:
+    from egovip.fusion.orient_train import cli_ensemble_orient
+
+    return int(cli_ensemble_orient(args) or 0)
+
+
 def _cmd_train_orient(args: argparse.Namespace) -> int:
     from egovip.fusion.orient_train import cli_train_orient
 
@@ -505,8 +511,26 @@ def build_parser() -> argparse.ArgumentParser:
     to.add_argument("--heads", type=int, default=4)
     to.add_argument("--d-ff", type=int, default=128)
     to.add_argument("--skip", choices=["visual", "lower", "none"], default="visual")
+    to.add_argument("--unseen-dir-weight", type=float, default=0.0,
+                    help="egovip option: weight of eq. 13's direction term for unseen bones "
+                         "(0: the paper, seen bones only)")
+    to.add_argument("--body-cues", action="store_true",
+                    help="egovip addition: also feed the head velocity, the head's drop below the "
+                         "standing height and the hip height (77 features; docs/orient_net.md)")
+    to.add_argument("--augment", default=None, metavar="FILE.json",
+                    help="input corruption: a JSON object of OrientAugmentConfig fields overriding "
+                         "the defaults (e.g. written by benchmarks/orient_input_stats.py from "
+                         "measured run-time errors)")
     to.add_argument("--no-resume", action="store_true", help="start over even if DIR/last.pt exists")
     to.set_defaults(func=_cmd_train_orient)
+    te = trsub.add_parser("orient-ensemble", help="one orientation network averaging several "
+                                                  "finished 'train orient' runs")
+    te.add_argument("--runs", required=True, nargs="+", metavar="DIR",
+                    help="run folders of 'egovip train orient' (their best.pt)")
+    te.add_argument("--data", required=True, nargs="+", metavar="DIR",
+                    help="dataset folders for the val / test evaluation")
+    te.add_argument("--out", required=True, metavar="DIR")
+    te.set_defaults(func=_cmd_ensemble_orient)
 
     tdp = trsub.add_parser("dip", help="the DIP baseline: 6 IMUs, BiLSTM over 20 past + 5 future "
                            "frames (paper 5)")

@@ -319,6 +319,11 @@ def frame_from_capture(capture, i: int, detection=None, with_images: bool = True
                  detection=detection)
 
 
+_HIPS = np.array([sk.J["l_hip"], sk.J["r_hip"]])
+#: Hip-centre height over the standing headset height of an upright adult, used for the body
+#: cues only until the hips are first seen (median of the Bandai training sequences: 0.57).
+_HIP_RATIO_STANDING = 0.57
+
 #: Per lower limb bone (LOWER_LIMB_IDX order): the upper bone's base, the middle joint, the
 #: tip, and the lower bone's index in skeleton.BONES (its length).
 _CHAINS = [(int(sk.LIMB_BONE_BASE[u]), int(sk.LIMB_BONE_BASE[b]), int(sk.LIMB_BONE_TIP[b]),
@@ -425,7 +430,6 @@ class Reconstructor:
         self.fusion = MultiViewFusion(rig, cfg.multiview)
         self.calib = ImuCalibration(mounts, cfg.imu_calib) if mounts else None
         self.body = BodyFit(None, cfg.body_fit)
-        self.features = OrientFeatureBuilder(self.fps)
         self.legs = LegLengthFromFloor(cfg.floor)
         self._orient = orient_net
         if cfg.method == "ours" and self._orient is None:
@@ -436,6 +440,11 @@ class Reconstructor:
                 raise InputError(path, "orientation network not found (train one with egovip "
                                  "train orient, or pass --orient-net)")
             self._orient = OrientationNetwork.from_file(path)
+        body_cues = bool(getattr(self._orient, "body_cues", False))
+        if body_cues and cfg.floor.floor_z is None:
+            raise InputError("orientation network", "takes body cues (head and hip heights), "
+                             "which need the floor height FloorConfig.floor_z")
+        self.features = OrientFeatureBuilder(self.fps, body_cues=body_cues)
         self.report: StepReport | None = None
         self.spine_oracle_m: float | None = None
         """A known spine length (m) for diagnostics (benchmarks/ablate_pipeline.py)."""
@@ -457,6 +466,8 @@ class Reconstructor:
         self.legs.reset()
         self._wearer.reset()
         self._wearer_height: float | None = None
+        self._standing_height: float | None = None
+        self._hip_height: float | None = None
         if self._orient is not None:
             self._orient.reset()
         self._state: BodyState | None = None
@@ -550,7 +561,7 @@ class Reconstructor:
                 seen = fit_valid[UPPER_TIP] & fit_valid[UPPER_BASE]
                 d_up = normalize(np.where(seen[:, None], J[UPPER_TIP] - J[UPPER_BASE], 1.0))
                 x = self.features.step(imu_res.R_world_bone[:n_low], a_world, self._R_root,
-                                       d_up, seen)
+                                       d_up, seen, **self._body_cues(frame, J, mv.valid))
                 upper = self._orient.step(x, self._R_root)
                 bone_rot[UPPER_LIMB_IDX] = upper
                 bone_given[UPPER_LIMB_IDX] = True
@@ -573,11 +584,29 @@ class Reconstructor:
 
     def _update_wearer(self, frame: Frame) -> float | None:
         """This frame's stature cue: the running quantile of the headset height over the
-        floor (None for hg3d, without a floor, or before ``StatureConfig.min_frames``)."""
+        floor (None for hg3d, without a floor, with the cue off or before
+        ``StatureConfig.min_frames``). The quantile itself is kept as ``_standing_height``
+        for the orientation network's body cues either way."""
         cfg, floor_z = self.config.stature, self.config.floor.floor_z
-        if self.method == "hg3d" or not cfg.enabled or floor_z is None:
+        if self.method == "hg3d" or floor_z is None:
             return None  # the paper's visual-only baseline stays as it was
-        return self._wearer.step(float(frame.T_world_head[2, 3]) - floor_z)
+        self._standing_height = self._wearer.step(float(frame.T_world_head[2, 3]) - floor_z)
+        return self._standing_height if cfg.enabled else None
+
+    def _body_cues(self, frame: Frame, joints: np.ndarray, valid: np.ndarray) -> dict:
+        """The orientation network's body cues of this frame (``OrientFeatureBuilder.step``):
+        the headset position, its drop below the standing height and the hip centre's height
+        over the floor over the standing height (the last known when the hips are missing)."""
+        if not self.features.body_cues:
+            return {}
+        floor_z = float(self.config.floor.floor_z)
+        p_head = np.asarray(frame.T_world_head, float)[:3, 3]
+        H = self._standing_height if self._standing_height else p_head[2] - floor_z
+        if valid[_HIPS].all():
+            self._hip_height = float(joints[_HIPS, 2].mean()) - floor_z
+        hip = self._hip_height if self._hip_height is not None else _HIP_RATIO_STANDING * H
+        return {"p_world_head": p_head, "head_drop_m": p_head[2] - floor_z - H,
+                "hip_ratio": hip / H}
 
     def _spine_target(self, frame: Frame) -> float | None:
         """The spine length the hips are pulled to (``MultiViewFusion.spine_target_m``)."""

@@ -90,6 +90,12 @@ DIR_IDX = np.array([1, 4, 7])
 FEATURE_LAYOUT = (
     "r(4x9 row-major R_root^T R_lower), w(4x3 rad/s root), a(4x3 m/s^2 root), v*d(4x3 root)"
 )
+#: egovip addition (``OrientNetConfig.body_cues``): 5 values after the 72 of eq. 12.
+N_BODY_CUES = 5
+BODY_CUES = slice(72, 77)
+BODY_CUES_LAYOUT = ("head velocity (3, m/s, root frame), head height over the floor minus the "
+                    "wearer's standing height (1, m), hip-centre height over the floor divided by "
+                    "the standing height (1)")
 
 
 # ----------------------------------------------------------------------------- pure features
@@ -128,6 +134,33 @@ def encode_visual(d_root: np.ndarray, seen: np.ndarray) -> np.ndarray:
     """The ``v * d^N`` block (..., 4, 3): the direction where seen, 1e-3 * (1, 1, 1) where not."""
     unseen = UNSEEN_WEIGHT * UNSEEN_DIRECTION
     return np.where(np.asarray(seen, dtype=bool)[..., None], d_root, unseen)
+
+
+def body_cue_features(
+    p_world_head: np.ndarray,
+    head_drop_m: np.ndarray,
+    hip_ratio: np.ndarray,
+    R_world_root: np.ndarray,
+    fps: float,
+    p_world_head_prev: np.ndarray | None = None,
+) -> np.ndarray:
+    """The 5 body cues (egovip addition, docs/orient_net.md) over T frames -> (T, 5).
+
+    ``p_world_head`` (T, 3) the headset position (VSLAM), ``head_drop_m`` (T,) its height over
+    the floor minus the wearer's standing height (the running quantile of
+    ``egovip.vision.depth_scale.WearerHeight``, so about 0 when standing upright and negative
+    when crouching or bending), ``hip_ratio`` (T,) the hip centre's height over the floor
+    (fused hips) divided by that standing height (a body-size-free leg-flexion cue, ~0.55 when
+    standing), ``R_world_root`` (T, 3, 3). The head velocity ``(p(t) - p(t-1)) fps`` is
+    turned into the root frame (0 at the first frame unless ``p_world_head_prev`` is given).
+    Every cue is heading invariant: velocity in the root frame, heights along the vertical.
+    """
+    p = np.asarray(p_world_head, float)
+    prev = np.concatenate([p[:1] if p_world_head_prev is None
+                           else np.asarray(p_world_head_prev, float)[None], p[:-1]], axis=0)
+    v_root = np.einsum("tji,tj->ti", np.asarray(R_world_root, float), (p - prev) * fps)
+    return np.concatenate([v_root, np.asarray(head_drop_m, float)[:, None],
+                           np.asarray(hip_ratio, float)[:, None]], axis=1)
 
 
 def angular_velocity_root(
@@ -182,16 +215,25 @@ def decode_output(y: np.ndarray, R_world_root: np.ndarray | None = None) -> np.n
 
 class OrientFeatureBuilder:
     """Online eq. 11-12: one 72-vector per frame, keeping the previous ``R^N`` for the angular
-    velocity (0 on the first frame after ``reset()``, as in ``orient_features``)."""
+    velocity (0 on the first frame after ``reset()``, as in ``orient_features``). With
+    ``body_cues`` the 5 body cues follow (77 values; ``step`` then needs ``p_world_head``,
+    ``head_drop_m`` and ``hip_ratio``)."""
 
-    def __init__(self, fps: float):
+    def __init__(self, fps: float, body_cues: bool = False):
         if not fps > 0:
             raise InputError("OrientFeatureBuilder", f"fps must be positive, got {fps}")
         self.fps = float(fps)
+        self.body_cues = bool(body_cues)
         self._R_N_prev: np.ndarray | None = None
+        self._p_head_prev: np.ndarray | None = None
+
+    @property
+    def n_features(self) -> int:
+        return N_FEATURES + (N_BODY_CUES if self.body_cues else 0)
 
     def reset(self) -> None:
         self._R_N_prev = None
+        self._p_head_prev = None
 
     def step(
         self,
@@ -200,8 +242,11 @@ class OrientFeatureBuilder:
         R_world_root: np.ndarray,
         d_world_upper: np.ndarray,
         seen_upper: np.ndarray,
+        p_world_head: np.ndarray | None = None,
+        head_drop_m: float | None = None,
+        hip_ratio: float | None = None,
     ) -> np.ndarray:
-        """(4, 3, 3), (4, 3), (3, 3), (4, 3), (4,) -> (72,)."""
+        """(4, 3, 3), (4, 3), (3, 3), (4, 3), (4,) [, (3,), float, float] -> (72,) or (77,)."""
         shapes = {"R_world_lower": (R_world_lower, (4, 3, 3)),
                   "a_world_lower": (a_world_lower, (4, 3)),
                   "R_world_root": (R_world_root, (3, 3)),
@@ -215,7 +260,21 @@ class OrientFeatureBuilder:
                             np.asarray(R_world_root)[None], np.asarray(d_world_upper)[None],
                             np.asarray(seen_upper)[None], self.fps, self._R_N_prev)
         self._R_N_prev = (R_world_root.T @ R_world_lower).copy()
-        return x[0]
+        if not self.body_cues:
+            return x[0]
+        cues = {"p_world_head": p_world_head, "head_drop_m": head_drop_m,
+                "hip_ratio": hip_ratio}
+        for name, v in cues.items():
+            if v is None or not np.all(np.isfinite(v)):
+                raise InputError("OrientFeatureBuilder.step", f"body cues need a finite {name}, "
+                                 f"got {v!r}")
+        p = np.asarray(p_world_head, float)
+        if p.shape != (3,):
+            raise InputError("OrientFeatureBuilder.step", f"p_world_head must be (3,), got {p.shape}")
+        b = body_cue_features(p[None], np.array([head_drop_m]), np.array([hip_ratio]),
+                              np.asarray(R_world_root)[None], self.fps, self._p_head_prev)
+        self._p_head_prev = p.copy()
+        return np.concatenate([x[0], b[0]])
 
 
 # ----------------------------------------------------------------------------- sequences on disk
@@ -235,6 +294,8 @@ class OrientSequence:
         acc_sensor: (T, 4, 3) their specific force, sensor frame.
         R_W: (4, 3, 3) their true offsets.
         R_bone_sensor: (4, 3, 3) their nominal mounts.
+        p_world_head: (T, 3) the headset positions VSLAM reported (``head_vslam``; the true
+            ones where a file has no VSLAM track), for the body cues; None if neither exists.
     """
 
     name: str
@@ -246,6 +307,7 @@ class OrientSequence:
     acc_sensor: np.ndarray
     R_W: np.ndarray
     R_bone_sensor: np.ndarray
+    p_world_head: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -307,6 +369,9 @@ def load_orient_sequence(
         quat = _array(data, "imu_quat", path, (T, S, 4))[:, sel]
         acc = _array(data, "imu_acc", path, (T, S, 3))[:, sel]
         R_W = _array(data, "gt_imu_offsets", path, (S, 3, 3))[sel]
+        head_key = next((k for k in ("head_vslam", "gt_T_world_head") if k in data), None)
+        p_head = (None if head_key is None
+                  else _array(data, head_key, path, (T, 4, 4))[:, :3, 3])
     norm = np.linalg.norm(quat, axis=-1)
     if np.abs(norm - 1.0).max() > 1e-3:
         raise InputError(path, "array 'imu_quat' holds a non-unit quaternion")
@@ -317,7 +382,7 @@ def load_orient_sequence(
     return OrientSequence(name=path.stem, fps=fps, joints_world=joints,
                           R_world_upper=bone_rot[:, UPPER_LIMB_IDX], visibility=vis,
                           quat_wxyz=quat / norm[..., None], acc_sensor=acc, R_W=R_W,
-                          R_bone_sensor=R_bs)
+                          R_bone_sensor=R_bs, p_world_head=p_head)
 
 
 def load_split(data_dir: str | Path, split: str) -> list[OrientSequence]:
@@ -378,6 +443,11 @@ class OrientAugmentConfig:
     """Largest angle of that rotation for the arms (uniform angle, random axis)."""
     leg_rotation_deg: float = 20.0
     """Largest angle of that rotation for the legs."""
+    hip_height_bias_m: float = 0.02
+    """Body cues only: std of a constant error of the hip-centre height per sequence pass (the
+    fused hips' error)."""
+    hip_height_noise_m: float = 0.015
+    """Body cues only: std of a slowly varying (0.5 s) hip-height error."""
 
     @classmethod
     def clean(cls) -> OrientAugmentConfig:
@@ -385,7 +455,8 @@ class OrientAugmentConfig:
         return cls(offset_error_deg=0.0, root_bias_deg=0.0, root_noise_deg=0.0, lower_noise_deg=0.0,
                    acc_noise_m_s2=0.0, dir_noise_deg=(0.0, 0.0), dir_smooth_deg=0.0, drop_prob=0.0,
                    burst_rate_hz=0.0, outlier_prob=0.0, max_visual_lag=0, repeat_prob=0.0,
-                   window_blind_prob=0.0, limb_rotation_prob=0.0)
+                   window_blind_prob=0.0, limb_rotation_prob=0.0, hip_height_bias_m=0.0,
+                   hip_height_noise_m=0.0)
 
 
 @dataclass
@@ -449,8 +520,12 @@ def sequence_features(
     seq: OrientSequence,
     aug: OrientAugmentConfig | None = None,
     rng: np.random.Generator | None = None,
+    body_cues: bool = False,
 ) -> SequenceFeatures:
-    """One pass of eq. 11-12 over a sequence with fresh random corruption (``aug``; None: clean)."""
+    """One pass of eq. 11-12 over a sequence with fresh random corruption (``aug``; None: clean).
+    With ``body_cues`` the 5 body cues follow (77 values): the VSLAM head track, its drop below
+    the online standing height (``WearerHeight``, floor z = 0) and the true hip-centre height
+    with a constant and a slow error (``hip_height_bias_m``, ``hip_height_noise_m``) over it."""
     aug = aug or OrientAugmentConfig.clean()
     rng = rng or np.random.default_rng(0)
     T, fps = seq.n_frames, seq.fps
@@ -507,9 +582,28 @@ def sequence_features(
     d_world = np.einsum("tij,tsj->tsi", R_root, d_N)
 
     x = orient_features(R_lower, a_lower, R_root, d_world, seen, fps)
+    if body_cues:
+        x = np.concatenate([x, _sequence_body_cues(seq, aug, rng, R_root)], axis=1)
     y = orient_targets(R_upper, R_root)
     return SequenceFeatures(x=x.astype(np.float32), y=y.astype(np.float32), seen=seen,
                             R_world_root=R_root)
+
+
+def _sequence_body_cues(seq: OrientSequence, aug: OrientAugmentConfig,
+                        rng: np.random.Generator, R_root: np.ndarray) -> np.ndarray:
+    from egovip.vision.depth_scale import WearerHeight
+
+    if seq.p_world_head is None:
+        raise InputError(seq.name, "body cues need the headset track (head_vslam or "
+                                   "gt_T_world_head); rebuild the dataset")
+    T = seq.n_frames
+    z_head = seq.p_world_head[:, 2]
+    H = np.array([np.nan if h is None else h for h in WearerHeight().series(z_head)])
+    hip_z = seq.joints_world[:, [sk.J["l_hip"], sk.J["r_hip"]], 2].mean(1)
+    if aug.hip_height_bias_m > 0 or aug.hip_height_noise_m > 0:
+        hip_z = (hip_z + aug.hip_height_bias_m * rng.standard_normal()
+                 + aug.hip_height_noise_m * _smooth_series(rng, T, (), seq.fps, 0.5))
+    return body_cue_features(seq.p_world_head, z_head - H, hip_z / H, R_root, seq.fps)
 
 
 # ----------------------------------------------------------------------------- windows
@@ -547,6 +641,7 @@ class OrientWindowDataset(Dataset):
     seed: int = 0
     window: int = WINDOW
     fixed: bool = False
+    body_cues: bool = False
 
     def __post_init__(self) -> None:
         if not self.sequences:
@@ -568,7 +663,8 @@ class OrientWindowDataset(Dataset):
         self._epoch = epoch
         root = np.random.SeedSequence([self.seed, epoch])
         rngs = [np.random.default_rng(s) for s in root.spawn(len(self.sequences) + 1)]
-        parts = [sequence_features(s, self.augment, r) for s, r in zip(self.sequences, rngs)]
+        parts = [sequence_features(s, self.augment, r, self.body_cues)
+                 for s, r in zip(self.sequences, rngs)]
         self._rng = rngs[-1]
         self.x = np.concatenate([p.x for p in parts])
         self.y = np.concatenate([p.y for p in parts])

@@ -29,6 +29,7 @@ import dataclasses
 import json
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,8 +39,10 @@ from torch import nn
 
 from egovip.errors import InputError, require_file
 from egovip.fusion.orient_data import (
+    BODY_CUES_LAYOUT,
     DIR_IDX,
     FEATURE_LAYOUT,
+    N_BODY_CUES,
     N_FEATURES,
     N_OUTPUTS,
     UPPER_BONES,
@@ -73,6 +76,13 @@ class OrientNetConfig:
     skip: str = "visual"
     """What the last layer's output is added to: ``visual`` (the lower bone turned onto the
     visual direction where seen), ``lower`` (the lower bone), ``none``."""
+    body_cues: bool = False
+    """egovip addition: 5 body cues after the 72 features of eq. 12 (head velocity, head drop
+    below the standing height, hip height; ``orient_data.body_cue_features``), 77 in all."""
+
+    @property
+    def n_features(self) -> int:
+        return N_FEATURES + (N_BODY_CUES if self.body_cues else 0)
 
     def __post_init__(self) -> None:
         if self.skip not in SKIPS:
@@ -147,10 +157,11 @@ class OrientTransformer(nn.Module):
         def buf(v, default):
             return torch.as_tensor(default if v is None else v, dtype=torch.float32).clone()
 
-        self.register_buffer("feature_mean", buf(feature_mean, np.zeros(N_FEATURES)))
-        self.register_buffer("feature_std", buf(feature_std, np.ones(N_FEATURES)))
+        nf = cfg.n_features
+        self.register_buffer("feature_mean", buf(feature_mean, np.zeros(nf)))
+        self.register_buffer("feature_std", buf(feature_std, np.ones(nf)))
         self.register_buffer("positions", sinusoidal_positions(cfg.window, cfg.d_model))
-        self.embed = nn.Linear(N_FEATURES, cfg.d_model)
+        self.embed = nn.Linear(nf, cfg.d_model)
         self.drop = nn.Dropout(cfg.dropout)
         layer = nn.TransformerEncoderLayer(cfg.d_model, cfg.n_heads, cfg.d_ff, cfg.dropout,
                                            batch_first=True, norm_first=True)
@@ -191,24 +202,51 @@ class OrientLoss:
 
 def orient_loss(
     y: torch.Tensor, y_gt: torch.Tensor, seen: torch.Tensor, dir_weight: float = 1.0,
-    eps: float = 1e-6,
+    eps: float = 1e-6, unseen_dir_weight: float = 0.0,
 ) -> OrientLoss:
     """Eq. 13: ``||y - y_gt||^2 + sum_i v_i acos(d(R_i^o) . d_i^gt)`` averaged over the batch.
 
     y, y_gt (B, 36); seen (B, 4) the visual-input flags v_i of the last frame. d(R^o) is the
     normalised y column of the raw output; the cosine is clamped to [-1 + eps, 1 - eps] so that
-    acos keeps a finite gradient when the directions agree exactly.
+    acos keeps a finite gradient when the directions agree exactly. ``unseen_dir_weight``
+    (egovip option, 0 = the paper) also weights the direction term of unseen bones,
+    ``v_i + w (1 - v_i)``: the bone direction is what places the elbows and knees.
     """
     mse = ((y - y_gt) ** 2).sum(-1).mean()
     cos = (output_directions(y) * output_directions(y_gt)).sum(-1).clamp(-1 + eps, 1 - eps)
-    direction = (seen * torch.acos(cos)).sum(-1).mean()
+    weight = seen + unseen_dir_weight * (1.0 - seen)
+    direction = (weight * torch.acos(cos)).sum(-1).mean()
     return OrientLoss(total=mse + dir_weight * direction, mse=mse, direction=direction)
+
+
+class OrientEnsemble(nn.Module):
+    """The mean raw output of several trained :class:`OrientTransformer` s with the same
+    inputs (egovip addition; ``egovip train orient-ensemble``). Averaging the 36 raw values
+    before the SVD projection is the chordal mean of the members' rotations: independent
+    training runs err differently, so the mean errs less (docs/orient_net.md, measured)."""
+
+    def __init__(self, members: Sequence[OrientTransformer]):
+        super().__init__()
+        members = list(members)
+        if not members:
+            raise InputError("OrientEnsemble", "needs at least one member")
+        first = members[0].config
+        for m in members[1:]:
+            if (m.config.window, m.config.n_features) != (first.window, first.n_features):
+                raise InputError("OrientEnsemble", "members differ in window or features: "
+                                 f"{m.config.to_dict()} vs {first.to_dict()}")
+        self.members = nn.ModuleList(members)
+        self.config = first
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m(x) for m in self.members]).mean(0)
 
 
 # ----------------------------------------------------------------------------- ONNX
 
 
-def export_onnx(model: OrientTransformer, path: str | Path, metadata: dict | None = None) -> Path:
+def export_onnx(model: OrientTransformer | OrientEnsemble, path: str | Path,
+                metadata: dict | None = None) -> Path:
     """Write ``model`` as ONNX (opset 17): input ``x`` (B, n, 72) float32, output ``y`` (B, 36);
     the config, fps and layout go into the metadata (``OrientationNetwork.from_file`` reads it)."""
     import warnings
@@ -218,7 +256,7 @@ def export_onnx(model: OrientTransformer, path: str | Path, metadata: dict | Non
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
-    x = torch.zeros(1, model.config.window, N_FEATURES)
+    x = torch.zeros(1, model.config.window, model.config.n_features)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
         torch.onnx.export(model, (x,), str(path), opset_version=17, dynamo=False,
@@ -226,8 +264,10 @@ def export_onnx(model: OrientTransformer, path: str | Path, metadata: dict | Non
                           dynamic_axes={"x": {0: "batch"}, "y": {0: "batch"}})
     proto = onnx.load(str(path))
     meta = {"format": ONNX_FORMAT, "window": str(model.config.window),
-            "n_features": str(N_FEATURES), "n_outputs": str(N_OUTPUTS),
-            "feature_layout": FEATURE_LAYOUT, "upper_bones": ",".join(UPPER_BONES),
+            "n_features": str(model.config.n_features), "n_outputs": str(N_OUTPUTS),
+            "feature_layout": FEATURE_LAYOUT + (", " + BODY_CUES_LAYOUT
+                                                if model.config.body_cues else ""),
+            "body_cues": str(int(model.config.body_cues)), "upper_bones": ",".join(UPPER_BONES),
             "config": json.dumps(model.config.to_dict())}
     meta.update({k: str(v) for k, v in (metadata or {}).items()})
     del proto.metadata_props[:]
@@ -246,12 +286,16 @@ class OrientationNetwork:
     sequences. Not thread-safe (one instance per stream).
     """
 
-    def __init__(self, session, window: int, fps: float | None, metadata: dict[str, str]):
+    def __init__(self, session, window: int, fps: float | None, metadata: dict[str, str],
+                 n_features: int = N_FEATURES):
         self._session = session
         self.window = window
         self.fps = fps
         self.metadata = metadata
-        self._buf = np.zeros((window, N_FEATURES), np.float32)
+        self.n_features = int(n_features)
+        #: the network takes the 5 body cues after eq. 12's 72 features (OrientNetConfig.body_cues)
+        self.body_cues = self.n_features == N_FEATURES + N_BODY_CUES
+        self._buf = np.zeros((window, self.n_features), np.float32)
         self._head = 0  # ring index of the oldest frame once full
         self._count = 0
 
@@ -274,11 +318,12 @@ class OrientationNetwork:
             raise InputError(path, f"not an egovip orientation network (format "
                                    f"{meta.get('format')!r}, expected {ONNX_FORMAT!r})")
         inp = session.get_inputs()[0]
-        if inp.name != "x" or len(inp.shape) != 3 or inp.shape[2] != N_FEATURES:
-            raise InputError(path, f"input must be x (B, n, {N_FEATURES}), "
-                                   f"got {inp.name} {inp.shape}")
+        sizes = (N_FEATURES, N_FEATURES + N_BODY_CUES)
+        if inp.name != "x" or len(inp.shape) != 3 or inp.shape[2] not in sizes:
+            raise InputError(path, f"input must be x (B, n, {N_FEATURES} or "
+                                   f"{N_FEATURES + N_BODY_CUES}), got {inp.name} {inp.shape}")
         fps = float(meta["fps"]) if "fps" in meta else None
-        return cls(session, int(meta.get("window", WINDOW)), fps, meta)
+        return cls(session, int(meta.get("window", WINDOW)), fps, meta, int(inp.shape[2]))
 
     def reset(self) -> None:
         self._count = 0
@@ -297,9 +342,9 @@ class OrientationNetwork:
     def push(self, features_t: np.ndarray) -> None:
         """Add one frame's features (72,) to the window."""
         x = np.asarray(features_t, dtype=np.float32)
-        if x.shape != (N_FEATURES,) or not np.all(np.isfinite(x)):
-            raise InputError("OrientationNetwork.step", f"features must be ({N_FEATURES},) finite, "
-                             f"got shape {x.shape}")
+        if x.shape != (self.n_features,) or not np.all(np.isfinite(x)):
+            raise InputError("OrientationNetwork.step", f"features must be ({self.n_features},) "
+                             f"finite, got shape {x.shape}")
         if self._count < self.window:
             self._buf[self._count] = x
             self._count += 1
@@ -329,9 +374,9 @@ class OrientationNetwork:
         from egovip.fusion.orient_data import window_indices
 
         features = np.asarray(features, dtype=np.float32)
-        if features.ndim != 2 or features.shape[1] != N_FEATURES:
+        if features.ndim != 2 or features.shape[1] != self.n_features:
             raise InputError("OrientationNetwork.run",
-                             f"features must be (T, {N_FEATURES}), got {features.shape}")
+                             f"features must be (T, {self.n_features}), got {features.shape}")
         windows = features[window_indices(len(features), self.window)]
         y = np.concatenate([self.predict_root(windows[i : i + batch])
                             for i in range(0, len(windows), batch)])

@@ -27,6 +27,7 @@ import math
 import shlex
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +35,7 @@ import numpy as np
 import torch
 
 from egovip import geometry as geo
-from egovip.errors import InputError
+from egovip.errors import InputError, load_json
 from egovip.fusion.orient_data import (
     ROT,
     UPPER_BONES,
@@ -45,6 +46,7 @@ from egovip.fusion.orient_data import (
 )
 from egovip.fusion.orient_net import (
     OrientationNetwork,
+    OrientEnsemble,
     OrientNetConfig,
     OrientTransformer,
     export_onnx,
@@ -72,6 +74,9 @@ class OrientTrainConfig:
     """Clip the gradient norm at this value (0: off)."""
     dir_weight: float = 1.0
     """Weight of the acos direction term of eq. 13."""
+    unseen_dir_weight: float = 0.0
+    """egovip option (0: the paper): the direction term also for bones not seen, with this
+    weight relative to the seen ones (``orient_loss``)."""
     seed: int = 0
     max_minutes: float | None = None
     """Stop after the epoch that exceeds this much training time (summed over resumes)."""
@@ -320,9 +325,10 @@ def train_orient(
     torch.manual_seed(cfg.seed)
 
     train_seqs, val_split, val_seqs = _load_splits(data_dir, cfg)
-    train_ds = OrientWindowDataset(train_seqs, cfg.augment, seed=cfg.seed, window=cfg.net.window)
+    train_ds = OrientWindowDataset(train_seqs, cfg.augment, seed=cfg.seed, window=cfg.net.window,
+                                   body_cues=cfg.net.body_cues)
     val_ds = OrientWindowDataset(val_seqs, _eval_augment(cfg.augment), seed=cfg.seed + 1,
-                                 window=cfg.net.window, fixed=True)
+                                 window=cfg.net.window, fixed=True, body_cues=cfg.net.body_cues)
     log.info("train: %d sequences, %d windows; %s: %d sequences, %d windows", len(train_seqs),
              len(train_ds), val_split, len(val_seqs), len(val_ds))
 
@@ -358,7 +364,8 @@ def train_orient(
                    leave=False, disable=None)
         for k in bar:
             b = train_ds.get_batch(order[k * cfg.batch_size : (k + 1) * cfg.batch_size])
-            loss = orient_loss(model(b.x), b.y, b.seen, cfg.dir_weight)
+            loss = orient_loss(model(b.x), b.y, b.seen, cfg.dir_weight,
+                               unseen_dir_weight=cfg.unseen_dir_weight)
             run.optimize(model, loss.total, cfg.grad_clip)
             sums += [loss.total.item(), loss.mse.item(), loss.direction.item()]
             bar.set_postfix(loss=f"{sums[0] / (k + 1):.4f}")
@@ -438,7 +445,8 @@ def _finish(model, cfg, data_dir, out, command, epochs_done, best_epoch, elapsed
             if not seqs:
                 continue
             ds = OrientWindowDataset(seqs, _eval_augment(cfg.augment), seed=cfg.seed + 1,
-                                     window=cfg.net.window, fixed=True)
+                                     window=cfg.net.window, fixed=True,
+                                     body_cues=cfg.net.body_cues)
         metrics[split] = evaluate_orient(net.predict_root, ds)
         metrics[split]["sequences"] = len(ds.sequences)
     latency = _onnx_latency_ms(net, x[:, -1])
@@ -478,38 +486,9 @@ def _fmt(v) -> str:
     return "-" if v is None else f"{v:.2f}"
 
 
-def write_model_card(out: Path, cfg, data_dir: list[Path], command: str, epochs_done: int,
-                     best_epoch: int, elapsed: float, metrics: dict, onnx_diff: float,
-                     latency_ms: float, train_seqs, model) -> Path:
-    """``orient_net.json`` (everything) and ``orient_net.md`` (the readable card)."""
-    data = _data_summary(data_dir, train_seqs)
-    params = int(sum(p.numel() for p in model.parameters()))
-    card = {"model": "egovip orientation network (paper 4.5)", "onnx": ONNX_NAME,
-            "command": command, "seed": cfg.seed, "config": cfg.to_dict(), "parameters": params,
-            "epochs_done": epochs_done, "best_epoch": best_epoch, "train_seconds": elapsed,
-            "written": time.strftime("%Y-%m-%d %H:%M:%S %z"), "data": data, "metrics": metrics,
-            "onnx_max_abs_diff": onnx_diff, "onnx_step_latency_ms": latency_ms}
-    (out / "orient_net.json").write_text(json.dumps(card, indent=2))
-    lines = [
-        "# Orientation network (paper 4.5)", "",
-        f"`{ONNX_NAME}`: input `x` (B, {cfg.net.window}, 72) raw eq. 12 features, output `y` "
-        "(B, 36) upper-bone rotations in the root frame (docs/orient_net.md).", "",
-        f"- Command: `{command}`",
-        f"- Seed: {cfg.seed}; written {card['written']}",
-        f"- Network: {cfg.net.to_dict()}, {params} parameters",
-        f"- Training: {epochs_done} epochs, best at epoch {best_epoch}, "
-        f"{elapsed / 60:.1f} min on CPU ({cfg.threads} threads)",
-        f"- Data: {', '.join('`' + r['dir'] + '`' for r in data['dirs'])}, "
-        f"{data['train_sequences']} training sequences "
-        f"({data['train_frames']} frames); clips per split {data.get('clips_per_split', '?')}",
-        f"- ONNX == PyTorch within {onnx_diff:.1e}; one `step` takes {latency_ms:.2f} ms "
-        "(ONNX Runtime, 1 thread, median)",
-    ]
-    if data.get("bandai"):
-        lines.append("- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
-                     "(CC BY-NC 4.0, (c) 2022 Bandai Namco Research Inc.): these weights are "
-                     "for non-commercial use only.")
-    lines += ["", "Upper-bone errors (degrees, mean) on held-out windows with the training input "
+def _metric_lines(metrics: dict) -> list[str]:
+    """The model card's tables of held-out upper-bone errors."""
+    lines = ["", "Upper-bone errors (degrees, mean) on held-out windows with the training input "
               "corruption (IMU offset error, root noise, visual noise and drop-out):", "",
               "| split | windows | seen | net rot | net rot seen | net rot unseen | net dir | "
               "net dir seen | lower=upper rot | lower=upper dir | visual dir seen |",
@@ -525,21 +504,209 @@ def write_model_card(out: Path, cfg, data_dir: list[Path], command: str, epochs_
     for split, m in metrics.items():
         per = ", ".join(f"{b} {v:.2f}" for b, v in m["net"]["per_bone_rot_deg"].items())
         lines.append(f"- {split}: {per}")
+    return lines
+
+
+def write_model_card(out: Path, cfg, data_dir: list[Path], command: str, epochs_done: int,
+                     best_epoch: int, elapsed: float, metrics: dict, onnx_diff: float,
+                     latency_ms: float, train_seqs, model) -> Path:
+    """``orient_net.json`` (everything) and ``orient_net.md`` (the readable card)."""
+    data = _data_summary(data_dir, train_seqs)
+    params = int(sum(p.numel() for p in model.parameters()))
+    card = {"model": "egovip orientation network (paper 4.5)", "onnx": ONNX_NAME,
+            "command": command, "seed": cfg.seed, "config": cfg.to_dict(), "parameters": params,
+            "epochs_done": epochs_done, "best_epoch": best_epoch, "train_seconds": elapsed,
+            "written": time.strftime("%Y-%m-%d %H:%M:%S %z"), "data": data, "metrics": metrics,
+            "onnx_max_abs_diff": onnx_diff, "onnx_step_latency_ms": latency_ms}
+    (out / "orient_net.json").write_text(json.dumps(card, indent=2))
+    lines = [
+        "# Orientation network (paper 4.5)", "",
+        f"`{ONNX_NAME}`: input `x` (B, {cfg.net.window}, {cfg.net.n_features}) raw eq. 12 features"
+        + (" and the 5 body cues" if cfg.net.body_cues else "")
+        + ", output `y` (B, 36) upper-bone rotations in the root frame (docs/orient_net.md).", "",
+        f"- Command: `{command}`",
+        f"- Seed: {cfg.seed}; written {card['written']}",
+        f"- Network: {cfg.net.to_dict()}, {params} parameters",
+        f"- Training: {epochs_done} epochs, best at epoch {best_epoch}, "
+        f"{elapsed / 60:.1f} min on CPU ({cfg.threads} threads)",
+        f"- Data: {', '.join('`' + r['dir'] + '`' for r in data['dirs'])}, "
+        f"{data['train_sequences']} training sequences "
+        f"({data['train_frames']} frames); clips per split {data.get('clips_per_split', '?')}",
+        f"- ONNX == PyTorch within {onnx_diff:.1e}; one `step` takes {latency_ms:.2f} ms "
+        "(ONNX Runtime, 1 thread, median)",
+    ]
+    if data.get("bandai"):
+        lines.append("- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
+                     "(CC BY-NC 4.0, (c) 2022 Bandai Namco Research Inc.): these weights are "
+                     "for non-commercial use only.")
+    lines += _metric_lines(metrics)
     path = out / "orient_net.md"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
+# ----------------------------------------------------------------------------- ensembles
+
+
+def _load_member(run: Path) -> tuple[OrientTransformer, OrientTrainConfig, dict]:
+    """The best model of a finished ``train_orient`` run folder, its config and its card."""
+    run = Path(run)
+    cfg_d = load_json(run / "config.json", "orientation run config (a train orient --out folder)")
+    try:
+        cfg = OrientTrainConfig.from_dict(cfg_d)
+    except (TypeError, ValueError) as e:
+        raise InputError(run / "config.json", f"not an orientation training config: {e}") from None
+    best = run / "best.pt"
+    if not best.is_file():
+        raise InputError(best, "not found (the run has not finished an epoch)")
+    state = torch.load(best, weights_only=False)
+    model = OrientTransformer(cfg.net)
+    model.load_state_dict(state["model"])
+    card_path = run / "orient_net.json"
+    card = load_json(card_path, "member model card") if card_path.is_file() else {}
+    return model.eval(), cfg, card
+
+
+def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
+                    command: str = "") -> OrientTrainResult:
+    """One ONNX network averaging the best models of several finished runs (``OrientEnsemble``),
+    evaluated like a single run on val and test of ``data_dir``, with a model card that lists
+    every member's command, seed, time and score."""
+    if len(runs) < 2:
+        raise InputError("--runs", f"an ensemble needs at least 2 runs, got {len(runs)}")
+    members = [_load_member(r) for r in runs]
+    cfg0 = members[0][1]
+    for (_, c, _), r in zip(members[1:], runs[1:]):
+        if c.net.n_features != cfg0.net.n_features or c.net.window != cfg0.net.window:
+            raise InputError(r, f"takes {c.net.n_features} features x {c.net.window} frames, "
+                             f"the first run {cfg0.net.n_features} x {cfg0.net.window}")
+    model = OrientEnsemble([m for m, _, _ in members]).eval()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dirs = _data_dirs(data_dir)
+    eval_sets = {}
+    for split in ("val", "test"):
+        seqs = _load(dirs, split)
+        if seqs:
+            eval_sets[split] = OrientWindowDataset(seqs, _eval_augment(cfg0.augment),
+                                                   seed=cfg0.seed + 1, window=cfg0.net.window,
+                                                   fixed=True, body_cues=cfg0.net.body_cues)
+    if not eval_sets:
+        raise InputError(data_dir, "no val or test sequences to evaluate the ensemble on")
+    ds0 = next(iter(eval_sets.values()))
+    onnx_path = export_onnx(model, out / ONNX_NAME, metadata={
+        "fps": ds0.fps, "members": len(members), "seed": ",".join(str(c.seed) for _, c, _ in members)})
+    net = OrientationNetwork.from_file(onnx_path)
+    x, _, _ = ds0.window_arrays(np.arange(min(256, len(ds0))))
+    with torch.no_grad():
+        ref = model(torch.from_numpy(x)).numpy()
+    diff = float(np.abs(net.predict_root(x) - ref).max())
+    if diff > 1e-4:
+        raise RuntimeError(f"ONNX export {onnx_path} differs from PyTorch by {diff:.2e} (> 1e-4)")
+    metrics = {}
+    for split, ds in eval_sets.items():
+        metrics[split] = evaluate_orient(net.predict_root, ds)
+        metrics[split]["sequences"] = len(ds.sequences)
+    latency = _onnx_latency_ms(net, x[:, -1])
+    rows = []
+    for r, (_, c, card) in zip(runs, members):
+        val = card.get("metrics", {}).get("val", {}).get("net", {}).get("rot_deg", {})
+        rows.append({"run": str(r), "command": card.get("command"), "seed": c.seed,
+                     "train_seconds": card.get("train_seconds"),
+                     "best_epoch": card.get("best_epoch"),
+                     "val_rot_deg": val.get("all", {}).get("mean"), "config": c.to_dict()})
+    params = int(sum(p.numel() for p in model.parameters()))
+    data = _data_summary(dirs, [])
+    doc = {"model": "egovip orientation network ensemble (paper 4.5)", "onnx": ONNX_NAME,
+           "command": command, "members": rows, "parameters": params,
+           "written": time.strftime("%Y-%m-%d %H:%M:%S %z"), "data": data, "metrics": metrics,
+           "onnx_max_abs_diff": diff, "onnx_step_latency_ms": latency,
+           "train_seconds": float(sum(r["train_seconds"] or 0.0 for r in rows))}
+    (out / "orient_net.json").write_text(json.dumps(doc, indent=2))
+    lines = [
+        "# Orientation network: an ensemble of " + str(len(rows)) + " runs (paper 4.5)", "",
+        f"`{ONNX_NAME}`: input `x` (B, {cfg0.net.window}, {cfg0.net.n_features}) raw eq. 12 "
+        "features" + (" and the 5 body cues" if cfg0.net.body_cues else "")
+        + ", output `y` (B, 36) upper-bone rotations in the root frame, the mean of the "
+        "members' raw outputs (docs/orient_net.md).", "",
+        f"- Command: `{command}`",
+        f"- Written {doc['written']}; {params} parameters in all; training time "
+        f"{doc['train_seconds'] / 60:.1f} min summed over the members (CPU, 1 thread each)",
+        f"- ONNX == PyTorch within {diff:.1e}; one `step` takes {latency:.2f} ms "
+        "(ONNX Runtime, 1 thread, median)",
+        f"- Evaluated on {', '.join('`' + r['dir'] + '`' for r in data['dirs'])} with the "
+        "first member's input corruption", "",
+        "| member | seed | best epoch | train min | val rot (deg) | command |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        mins = "-" if r["train_seconds"] is None else f"{r['train_seconds'] / 60:.1f}"
+        lines.append(f"| `{r['run']}` | {r['seed']} | {r['best_epoch']} | {mins} | "
+                     f"{_fmt(r['val_rot_deg'])} | `{r['command']}` |")
+    if data.get("bandai"):
+        lines += ["", "- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
+                  "(CC BY-NC 4.0, (c) 2022 Bandai Namco Research Inc.): these weights are "
+                  "for non-commercial use only."]
+    lines += _metric_lines(metrics)
+    card_path = out / "orient_net.md"
+    card_path.write_text("\n".join(lines) + "\n")
+    return OrientTrainResult(onnx_path=onnx_path, card_path=card_path, epochs_done=0,
+                             best_epoch=0, metrics=metrics, onnx_max_abs_diff=diff,
+                             train_seconds=doc["train_seconds"])
+
+
+def cli_ensemble_orient(args) -> int:
+    """Handler of ``egovip train orient-ensemble``."""
+    command = "egovip train orient-ensemble " + " ".join(
+        ["--runs", *map(shlex.quote, args.runs), "--data", *map(shlex.quote, args.data),
+         "--out", shlex.quote(args.out)])
+    res = ensemble_orient(args.runs, [Path(d) for d in args.data], Path(args.out), command)
+    m = res.metrics.get("test") or next(iter(res.metrics.values()))
+    sys.stdout.write(f"wrote {res.onnx_path} and {res.card_path}: upper-bone error "
+                     f"{m['net']['rot_deg']['all']['mean']:.2f} deg\n")
+    return 0
+
+
 # ----------------------------------------------------------------------------- command line
+
+
+def load_augment_config(path: str | Path) -> OrientAugmentConfig:
+    """An :class:`OrientAugmentConfig` from a JSON object of some of its fields (the others
+    keep their defaults); unknown fields and wrong types are one-line errors naming the file."""
+    d = load_json(path, "--augment")
+    if not isinstance(d, dict):
+        raise InputError(str(path), "expected a JSON object of OrientAugmentConfig fields")
+    fields = {f.name: f for f in dataclasses.fields(OrientAugmentConfig)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise InputError(str(path), f"unknown field(s) {unknown}; known: {sorted(fields)}")
+    out = {}
+    for k, v in d.items():
+        default = getattr(OrientAugmentConfig(), k)
+        if isinstance(default, tuple):
+            ok = isinstance(v, list) and len(v) == len(default) and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+            v = tuple(float(x) for x in v) if ok else v
+        else:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            v = type(default)(v) if ok else v
+        if not ok or (isinstance(v, float) and not np.isfinite(v)):
+            raise InputError(str(path), f"field {k!r} must be like {default!r}, got {d[k]!r}")
+        out[k] = v
+    return OrientAugmentConfig(**out)
 
 
 def cli_train_orient(args) -> int:
     """Handler of ``egovip train orient`` (argparse namespace; see docs/orient_net.md)."""
     net = OrientNetConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
-                          d_ff=args.d_ff, skip=args.skip)
+                          d_ff=args.d_ff, skip=args.skip,
+                          body_cues=bool(getattr(args, "body_cues", False)))
+    augment = OrientAugmentConfig()
+    if getattr(args, "augment", None):
+        augment = load_augment_config(args.augment)
     cfg = OrientTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                             seed=args.seed, max_minutes=args.max_minutes,
-                            resume=not args.no_resume, threads=args.threads, net=net)
+                            resume=not args.no_resume, threads=args.threads, net=net,
+                            augment=augment,
+                            unseen_dir_weight=float(getattr(args, "unseen_dir_weight", 0.0)))
     res = train_orient([Path(d) for d in args.data], Path(args.out), cfg)
     m = res.metrics.get("test") or next(iter(res.metrics.values()))
     sys.stdout.write(
@@ -552,7 +719,9 @@ def cli_train_orient(args) -> int:
 __all__ = [
     "OrientTrainConfig",
     "OrientTrainResult",
+    "cli_ensemble_orient",
     "cli_train_orient",
+    "ensemble_orient",
     "evaluate_orient",
     "orientation_errors",
     "train_orient",
