@@ -496,5 +496,5 @@ def test_ensemble_of_runs_is_the_mean_of_its_members(tmp_path, tiny_dataset):
     assert res.metrics["val"]["net"]["rot_deg"]["all"]["mean"] is not None
     with pytest.raises(InputError, match="at least 2"):
         ensemble_orient(runs[:1], tiny_dataset, tmp_path / "one")
-    with pytest.raises(InputError, match="config.json"):
+    with pytest.raises(InputError, match=r"config\.json"):
         ensemble_orient([runs[0], tmp_path / "nothing"], tiny_dataset, tmp_path / "bad")

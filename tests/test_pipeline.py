@@ -221,6 +221,11 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
 
 def test_the_shipped_orientation_network_exists():
     assert default_orient_path().is_file(), "ship egovip/weights/orient_net.onnx (egovip train orient)"
+    assert default_orient_path(body_cues=False).is_file(), "ship weights/orient_net_paper.onnx"
+    from egovip.fusion.orient_net import OrientationNetwork
+
+    assert OrientationNetwork.from_file(default_orient_path()).body_cues
+    assert not OrientationNetwork.from_file(default_orient_path(body_cues=False)).body_cues
 
 
 def test_leg_lengths_from_the_floor_recover_a_wrong_scale(cap8):
@@ -326,6 +331,9 @@ def test_body_cue_network_gets_the_headset_and_hip_cues_online(cap8, gt_det, tmp
     path = str(export_onnx(model, tmp_path / "cues.onnx", metadata={"fps": cap8.fps}))
     with pytest.raises(InputError, match="floor"):
         Reconstructor(cap8.rig, _config("ours", orient_net=path, floor=FloorConfig(floor_z=None)))
+    # Without a floor and without an explicit network, the shipped 72-feature one is used.
+    no_floor = Reconstructor(cap8.rig, _config("ours", floor=FloorConfig(floor_z=None)))
+    assert not no_floor._orient.body_cues and no_floor.features.n_features == 72
     rec = Reconstructor(cap8.rig, _config("ours", orient_net=path), fps=cap8.fps)
     seen_x, roots, hips = [], [], []
     step = rec._orient.step

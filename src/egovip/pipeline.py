@@ -58,7 +58,7 @@ from egovip.fusion.orient_data import (
     UPPER_TIP,
     OrientFeatureBuilder,
 )
-from egovip.geometry import normalize, quat_wxyz_to_matrix
+from egovip.geometry import normalize
 from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
 
 log = logging.getLogger(__name__)
@@ -84,8 +84,11 @@ def default_detector_path(method: str) -> Path:
     return weights_dir() / name
 
 
-def default_orient_path() -> Path:
-    return weights_dir() / "orient_net.onnx"
+def default_orient_path(body_cues: bool = True) -> Path:
+    """The shipped orientation network: ``orient_net.onnx`` (with the body cues, which need
+    the floor height) or, with ``body_cues=False``, ``orient_net_paper.onnx`` (the paper's 72
+    features, for captures without a known floor)."""
+    return weights_dir() / ("orient_net.onnx" if body_cues else "orient_net_paper.onnx")
 
 
 @dataclass(frozen=True)
@@ -435,7 +438,8 @@ class Reconstructor:
         if cfg.method == "ours" and self._orient is None:
             from egovip.fusion.orient_net import OrientationNetwork
 
-            path = Path(cfg.orient_net) if cfg.orient_net else default_orient_path()
+            path = (Path(cfg.orient_net) if cfg.orient_net
+                    else default_orient_path(body_cues=cfg.floor.floor_z is not None))
             if not path.is_file():
                 raise InputError(path, "orientation network not found (train one with egovip "
                                  "train orient, or pass --orient-net)")
@@ -443,7 +447,8 @@ class Reconstructor:
         body_cues = bool(getattr(self._orient, "body_cues", False))
         if body_cues and cfg.floor.floor_z is None:
             raise InputError("orientation network", "takes body cues (head and hip heights), "
-                             "which need the floor height FloorConfig.floor_z")
+                             "which need the floor height FloorConfig.floor_z; without a floor "
+                             "use a 72-feature network such as the shipped orient_net_paper.onnx")
         self.features = OrientFeatureBuilder(self.fps, body_cues=body_cues)
         self.report: StepReport | None = None
         self.spine_oracle_m: float | None = None
@@ -556,7 +561,7 @@ class Reconstructor:
             else:
                 t3 = time.perf_counter()
                 acc = acc_used[:n_low]
-                R_world_sensor = imu_res.R_W[:n_low] @ quat_wxyz_to_matrix(q[:n_low])
+                R_world_sensor = imu_res.R_W[:n_low] @ imu_res.R_I[:n_low]
                 a_world = np.einsum("sij,sj->si", R_world_sensor, acc) + GRAVITY_WORLD
                 seen = fit_valid[UPPER_TIP] & fit_valid[UPPER_BASE]
                 d_up = normalize(np.where(seen[:, None], J[UPPER_TIP] - J[UPPER_BASE], 1.0))

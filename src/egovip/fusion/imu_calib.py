@@ -45,6 +45,7 @@ paper 4.5) comes from ``egovip.sim.imu.heading_reset``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from collections.abc import Sequence
@@ -328,7 +329,8 @@ class ImuCalibResult:
     Attributes:
         sites: the S IMU sites; ``bones`` the bone each is on.
         R_W: (S, 3, 3) current IMU rotation offsets.
-        R_H: (S, 3, 3) heading resets (paper 4.5), the yaw part of R_W.
+        R_H: (S, 3, 3) heading resets (paper 4.5), the yaw part of R_W (computed when first
+            read: the pipeline uses the full R_W, docs/orient_net.md).
         R_world_bone: (S, 3, 3) the bone rotations of eq. 8 (whether or not the bone is seen).
         d_I: (S, 3) inertial bone directions, eq. 9 (each sensor's global frame).
         d_V: (S, 3) visual bone directions in the world (NaN where not available).
@@ -336,12 +338,12 @@ class ImuCalibResult:
         n_clusters, n_samples: (S,) algorithm 1's state.
         spread: (S,) the conditioning of eq. 10 (see ``ImuOffsetCalibrator.spread``).
         elapsed_ms: time spent in :meth:`ImuCalibration.step`.
+        R_I: (S, 3, 3) the reported orientations of this frame as matrices.
     """
 
     sites: tuple[str, ...]
     bones: tuple[str, ...]
     R_W: np.ndarray
-    R_H: np.ndarray
     R_world_bone: np.ndarray
     d_I: np.ndarray
     d_V: np.ndarray
@@ -350,6 +352,11 @@ class ImuCalibResult:
     n_samples: np.ndarray
     spread: np.ndarray
     elapsed_ms: float = 0.0
+    R_I: np.ndarray | None = None
+
+    @functools.cached_property
+    def R_H(self) -> np.ndarray:
+        return heading_reset(self.R_W)
 
 
 class ImuCalibration:
@@ -443,13 +450,13 @@ class ImuCalibration:
                 used[i] = True
         R_W = self.R_W
         return ImuCalibResult(
-            sites=self.sites, bones=self.bones, R_W=R_W, R_H=heading_reset(R_W),
+            sites=self.sites, bones=self.bones, R_W=R_W,
             R_world_bone=bone_rotation_from_imu(R_W, R_I, self.R_bone_sensor),
             d_I=d_I, d_V=d_V, used=used,
             n_clusters=np.array([c.n_clusters for c in self.calibrators]),
             n_samples=np.array([c.n_samples for c in self.calibrators]),
             spread=np.array([c.spread for c in self.calibrators]),
-            elapsed_ms=(time.perf_counter() - t0) * 1e3,
+            elapsed_ms=(time.perf_counter() - t0) * 1e3, R_I=R_I,
         )
 
     def _visual_directions(self, joints_world, joints_valid, joint_conf, bone_lengths):
