@@ -423,10 +423,11 @@ def _onnx_latency_ms(net: OrientationNetwork, x: np.ndarray, n: int = 300) -> fl
     return float(np.median(times) * 1e3)
 
 
-def _finish(model, cfg, data_dir, out, command, epochs_done, best_epoch, elapsed, eval_sets,
-            train_seqs) -> OrientTrainResult:
-    onnx_path = export_onnx(model, out / ONNX_NAME, metadata={
-        "fps": eval_sets[next(iter(eval_sets))].fps, "seed": cfg.seed, "epoch": best_epoch})
+def _export_and_evaluate(model, out: Path, metadata: dict, eval_sets: dict):
+    """Export ``model`` to ``out/orient_net.onnx``, check the ONNX file against PyTorch (an
+    error beyond 1e-4), evaluate it on every split of ``eval_sets`` and time one ``step``.
+    Returns (onnx_path, max |difference|, metrics, step latency in ms)."""
+    onnx_path = export_onnx(model, out / ONNX_NAME, metadata=metadata)
     net = OrientationNetwork.from_file(onnx_path)
     ds0 = next(iter(eval_sets.values()))
     x, _, _ = ds0.window_arrays(np.arange(min(256, len(ds0))))
@@ -436,20 +437,34 @@ def _finish(model, cfg, data_dir, out, command, epochs_done, best_epoch, elapsed
     if diff > 1e-4:
         raise RuntimeError(f"ONNX export {onnx_path} differs from PyTorch by {diff:.2e} (> 1e-4)")
     log.info("ONNX == PyTorch within %.2e", diff)
-
     metrics = {}
+    for split, ds in eval_sets.items():
+        metrics[split] = evaluate_orient(net.predict_root, ds)
+        metrics[split]["sequences"] = len(ds.sequences)
+    return onnx_path, diff, metrics, _onnx_latency_ms(net, x[:, -1])
+
+
+def _eval_sets(dirs: list[Path], cfg: OrientTrainConfig, given: dict | None = None) -> dict:
+    """val and test window sets (those in ``given`` reused) with the evaluation corruption."""
+    sets = {}
     for split in ("val", "test"):
-        ds = eval_sets.get(split)
+        ds = (given or {}).get(split)
         if ds is None:
-            seqs = _load(data_dir, split)
+            seqs = _load(dirs, split)
             if not seqs:
                 continue
             ds = OrientWindowDataset(seqs, _eval_augment(cfg.augment), seed=cfg.seed + 1,
                                      window=cfg.net.window, fixed=True,
                                      body_cues=cfg.net.body_cues)
-        metrics[split] = evaluate_orient(net.predict_root, ds)
-        metrics[split]["sequences"] = len(ds.sequences)
-    latency = _onnx_latency_ms(net, x[:, -1])
+        sets[split] = ds
+    return sets
+
+
+def _finish(model, cfg, data_dir, out, command, epochs_done, best_epoch, elapsed, eval_sets,
+            train_seqs) -> OrientTrainResult:
+    sets = _eval_sets(data_dir, cfg, eval_sets)
+    onnx_path, diff, metrics, latency = _export_and_evaluate(model, out, {
+        "fps": next(iter(sets.values())).fps, "seed": cfg.seed, "epoch": best_epoch}, sets)
     card = write_model_card(out, cfg, data_dir, command, epochs_done, best_epoch, elapsed, metrics,
                             diff, latency, train_seqs, model)
     return OrientTrainResult(onnx_path=onnx_path, card_path=card, epochs_done=epochs_done,
@@ -584,30 +599,12 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dirs = _data_dirs(data_dir)
-    eval_sets = {}
-    for split in ("val", "test"):
-        seqs = _load(dirs, split)
-        if seqs:
-            eval_sets[split] = OrientWindowDataset(seqs, _eval_augment(cfg0.augment),
-                                                   seed=cfg0.seed + 1, window=cfg0.net.window,
-                                                   fixed=True, body_cues=cfg0.net.body_cues)
+    eval_sets = _eval_sets(dirs, cfg0)
     if not eval_sets:
         raise InputError(data_dir, "no val or test sequences to evaluate the ensemble on")
-    ds0 = next(iter(eval_sets.values()))
-    onnx_path = export_onnx(model, out / ONNX_NAME, metadata={
-        "fps": ds0.fps, "members": len(members), "seed": ",".join(str(c.seed) for _, c, _ in members)})
-    net = OrientationNetwork.from_file(onnx_path)
-    x, _, _ = ds0.window_arrays(np.arange(min(256, len(ds0))))
-    with torch.no_grad():
-        ref = model(torch.from_numpy(x)).numpy()
-    diff = float(np.abs(net.predict_root(x) - ref).max())
-    if diff > 1e-4:
-        raise RuntimeError(f"ONNX export {onnx_path} differs from PyTorch by {diff:.2e} (> 1e-4)")
-    metrics = {}
-    for split, ds in eval_sets.items():
-        metrics[split] = evaluate_orient(net.predict_root, ds)
-        metrics[split]["sequences"] = len(ds.sequences)
-    latency = _onnx_latency_ms(net, x[:, -1])
+    onnx_path, diff, metrics, latency = _export_and_evaluate(model, out, {
+        "fps": next(iter(eval_sets.values())).fps, "members": len(members),
+        "seed": ",".join(str(c.seed) for _, c, _ in members)}, eval_sets)
     rows = []
     for r, (_, c, card) in zip(runs, members):
         val = card.get("metrics", {}).get("val", {}).get("net", {}).get("rot_deg", {})
