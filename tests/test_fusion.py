@@ -636,3 +636,39 @@ def test_fusion_imu_calibration_and_body_fit_in_a_loop():
     assert errs[~unseen].mean() < 0.03
     assert errs[-30:].mean() < 0.05
     assert PARENT[sk.J["l_wrist"]] == sk.J["l_elbow"]
+
+
+def test_saved_calibration_continues_exactly(tmp_path):
+    """A calibration saved after k frames and loaded into a fresh one gives, frame by frame,
+    the same offsets as the uninterrupted run; a file of another rig is refused."""
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
+    from egovip.rig.headset import default_rig
+
+    rig = default_rig(imus=4)
+    rng = np.random.default_rng(3)
+    T = 60
+    R_I = geo.rotvec_to_matrix(rng.normal(size=(T, 4, 3)) * 0.8)
+    J = rng.normal(size=(T, 13, 3))
+    acc = rng.normal(size=(T, 4, 3)) + [0, 0, 9.81]
+    for nn in ("brute", "kdtree"):
+        cfg = ImuCalibConfig(nn=nn, k=8)
+        full = ImuCalibration(rig.imus, cfg)
+        ref = [full.step(R_I[t], J[t], acc=acc[t], root_rot=np.eye(3)).R_W for t in range(T)]
+        part = ImuCalibration(rig.imus, cfg)
+        for t in range(30):
+            part.step(R_I[t], J[t], acc=acc[t], root_rot=np.eye(3))
+        path = part.save(tmp_path / f"calib_{nn}.npz")
+        cont = ImuCalibration(rig.imus, cfg)
+        cont.load(path)
+        np.testing.assert_array_equal(cont.R_W, ref[29])
+        for t in range(30, T):
+            np.testing.assert_allclose(cont.step(R_I[t], J[t], acc=acc[t],
+                                                 root_rot=np.eye(3)).R_W, ref[t], atol=1e-12)
+        assert any(c.n_samples > 0 for c in cont.calibrators)
+    with pytest.raises(InputError, match="IMU sites"):
+        ImuCalibration(default_rig(imus=8).imus, ImuCalibConfig(k=8)).load(path)
+    with pytest.raises(InputError, match="k = 8"):
+        ImuCalibration(rig.imus, ImuCalibConfig(k=200)).load(path)
+    (tmp_path / "junk.npz").write_bytes(b"junk")
+    with pytest.raises(InputError, match="junk"):
+        ImuCalibration(rig.imus).load(tmp_path / "junk.npz")

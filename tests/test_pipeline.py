@@ -360,3 +360,37 @@ def test_body_cue_network_gets_the_headset_and_hip_cues_online(cap8, gt_det, tmp
     for i in range(cap8.n_frames):
         state = online.step(frame_from_capture(cap8, i, gt_det.frame(i)))
         np.testing.assert_array_equal(state.bone_rot, offline.bone_rot[i])
+
+
+def test_a_saved_calibration_warm_starts_the_next_capture(cap8, gt_det, tmp_path, capsys):
+    from egovip.cli import main
+
+    true_rw = np.asarray(cap8.groundtruth["imu_offsets"])
+    cold = Reconstructor(cap8.rig, _config("ours8"), fps=cap8.fps)
+    first_cold = []
+    cold.run(cap8, detections=gt_det, progress=False,
+             on_frame=lambda i, s, r: first_cold.append(r.imu.R_W) if i == 0 else None)
+    path = cold.save_calibration(tmp_path / "calib.npz")
+    end = cold.calib.R_W
+    warm = Reconstructor(cap8.rig, _config("ours8", calibration=str(path)), fps=cap8.fps)
+    np.testing.assert_array_equal(warm.calib.R_W, end)  # reset() loaded it
+    first_warm = []
+    warm.run(cap8, detections=gt_det, progress=False,
+             on_frame=lambda i, s, r: first_warm.append(r.imu.R_W) if i == 0 else None)
+    err_cold = rotation_angle_deg(first_cold[0], true_rw).mean()
+    err_warm = rotation_angle_deg(first_warm[0], true_rw).mean()
+    assert err_warm < 0.5 * err_cold, (err_warm, err_cold)
+    # The command line writes and reads the same file; hg3d has nothing to save.
+    det_path = tmp_path / "det.npz"
+    from egovip.vision.detector import save_detections
+
+    save_detections(det_path, gt_det)
+    out = tmp_path / "r.npz"
+    assert main(["reconstruct", str(cap8.path), "--out", str(out), "--method", "ours8",
+                 "--detections", str(det_path), "--no-shape", "--calibration-in", str(path),
+                 "--calibration-out", str(tmp_path / "calib2.npz")]) == 0
+    assert (tmp_path / "calib2.npz").is_file()
+    assert main(["reconstruct", str(cap8.path), "--out", str(out), "--method", "hg3d",
+                 "--detections", str(det_path), "--no-shape", "--calibration-out",
+                 str(tmp_path / "x.npz")]) == 2
+    assert "no IMU calibration" in capsys.readouterr().err

@@ -262,13 +262,12 @@ def _live_sender(url: str, method: str):
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
     from egovip import capture
+    from egovip.errors import InputError
     from egovip.pipeline import Reconstructor, ReconstructorConfig, save_result
 
     cap = capture.load(args.capture)
     out = Path(args.out)
     if out.suffix != ".npz":
-        from egovip.errors import InputError
-
         raise InputError(args.out, "the result file must end in .npz")
     detections = None
     if args.detections:
@@ -292,9 +291,16 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         else:
             cfg = ReconstructorConfig(method=args.method, detector=args.detector,
                                       orient_net=args.orient_net, detector_threads=args.threads,
-                                      fit_shape=not args.no_shape, pose_params=not args.no_shape)
+                                      fit_shape=not args.no_shape, pose_params=not args.no_shape,
+                                      calibration=args.calibration_in)
             rec = Reconstructor(cap.rig, cfg, fps=cap.fps)
+            if args.calibration_out and rec.calib is None:
+                raise InputError("--calibration-out", f"method {args.method!r} has no IMU "
+                                 "calibration")
             result = rec.run(cap, detections=detections, on_frame=on_frame)
+            if args.calibration_out:
+                rec.save_calibration(args.calibration_out)
+                sys.stdout.write(f"wrote {args.calibration_out}\n")
     finally:
         if sender is not None:
             log.info("streamed to %s: %s", args.stream, sender.stats)
@@ -658,6 +664,11 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--detections", default=None, metavar="DET.npz",
                     help="use these detections (egovip detect) instead of running the detector")
     rc.add_argument("--threads", type=int, default=2, help="detector threads")
+    rc.add_argument("--calibration-in", default=None, metavar="CALIB.npz",
+                    help="start the IMU calibration from an earlier capture's (same sensors, "
+                         "worn the same way)")
+    rc.add_argument("--calibration-out", default=None, metavar="CALIB.npz",
+                    help="write the IMU calibration learnt over this capture")
     rc.add_argument("--no-shape", action="store_true",
                     help="skip the shape fit and the body model's pose parameters")
     rc.add_argument("--stream", default=None, metavar="URL",

@@ -158,6 +158,10 @@ class ReconstructorConfig:
     tip (egovip option; docs/pipeline.md). ``ours`` and ``ours8`` only. Off by default: on the
     comparison clips it changed nothing that matters (5.27 vs 5.21 cm with the network's
     detections, 3.39 vs 3.40 cm with detections from the ground truth)."""
+    calibration: str | None = None
+    """A saved IMU calibration (``Reconstructor.save_calibration``, ``egovip reconstruct
+    --calibration-out``) to start from at every ``reset()`` instead of from nothing: the same
+    sensors worn the same way in an earlier capture (egovip addition; docs/pipeline.md)."""
     fit_shape: bool = True
     """Fit the body shape (eq. 4) over the sequence at the end of ``run`` (needs anny)."""
     pose_params: bool = True
@@ -462,10 +466,13 @@ class Reconstructor:
 
     # ------------------------------------------------------------------------------ state
     def reset(self) -> None:
-        """Start a new sequence: forget every frame, calibration and bone length."""
+        """Start a new sequence: forget every frame, calibration and bone length (the
+        calibration restarts from ``ReconstructorConfig.calibration`` when one is given)."""
         self.fusion.reset()
         if self.calib is not None:
             self.calib.reset()
+            if self.config.calibration:
+                self.calib.load(self.config.calibration)
         self.body.reset()
         self.features.reset()
         self.legs.reset()
@@ -624,6 +631,13 @@ class Reconstructor:
         if H is None or prior is None or prior.spine_from_head is None:
             return None
         return prior.spine_from_head_height(H)
+
+    def save_calibration(self, path: str | Path) -> Path:
+        """Write the IMU calibration learnt so far (``ReconstructorConfig.calibration`` of a
+        later capture of the same wearer and sensors starts from it)."""
+        if self.calib is None:
+            raise InputError("--calibration-out", f"method {self.method!r} has no IMU calibration")
+        return self.calib.save(path)
 
     # ------------------------------------------------------------------------------ a capture
     def run(self, capture, detections=None, progress: bool = True,

@@ -50,16 +50,20 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from egovip import skeleton as sk
-from egovip.errors import InputError
+from egovip.errors import InputError, require_file
 from egovip.geometry import quat_wxyz_to_matrix, wahba_from_matrix
 from egovip.sim.imu import heading_reset
 
 log = logging.getLogger(__name__)
+
+#: Format tag of a saved calibration (``ImuCalibration.save``).
+CALIB_FORMAT = "egovip-imu-calibration/1"
 
 #: d(R_0): the bone direction in its own rest frame (eq. 9), the bone's y axis.
 BONE_AXIS = np.array([0.0, 1.0, 0.0])
@@ -162,6 +166,42 @@ class ImuOffsetCalibrator:
         self._dirty = False
 
     # -- state ----------------------------------------------------------------------------
+    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge")
+    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged")
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything algorithm 1 has learnt (clusters, gravity and hinge sums, the offset), as
+        arrays: ``load_state_dict`` continues exactly where this left off."""
+        if self._dirty:
+            self._solve()
+        out = {k.lstrip("_"): np.array(getattr(self, k)) for k in self._ARRAYS}
+        out.update({k.lstrip("_"): np.array(getattr(self, k)) for k in self._SCALARS})
+        return out
+
+    def load_state_dict(self, state: dict, source: str = "calibration state") -> None:
+        k = self.config.k
+        shapes = {"_x": (k, 6), "_w": (k,), "_D": (k, k), "_R_W": (3, 3), "_H": (3, 3),
+                  "_g_sum": (3,), "_B_hinge": (3, 3)}
+        try:
+            arrays = {a: np.array(state[a.lstrip("_")], dtype=float) for a in self._ARRAYS}
+            scalars = {a: np.asarray(state[a.lstrip("_")]).item() for a in self._SCALARS}
+        except KeyError as e:
+            raise InputError(source, f"missing array {e.args[0]!r}") from None
+        for a, shape in shapes.items():
+            if arrays[a].shape != shape:
+                raise InputError(source, f"array {a.lstrip('_')!r} must be {shape} (k = {k}), "
+                                 f"got {arrays[a].shape}")
+        if not 0 <= int(scalars["_n"]) <= k:
+            raise InputError(source, f"cluster count {scalars['_n']} is not in [0, {k}]")
+        for a, v in arrays.items():
+            setattr(self, a, v)
+        for a in ("_n", "_g_n", "n_samples", "n_merged"):
+            setattr(self, a, int(scalars[a]))
+        self._hinge_w = float(scalars["_hinge_w"])
+        n = self._n
+        self._tree = cKDTree(self._x[:n]) if self.config.nn == "kdtree" and n else None
+        self._dirty = False
+
     @property
     def R_W(self) -> np.ndarray:
         """The current IMU rotation offset (3, 3)."""
@@ -387,6 +427,43 @@ class ImuCalibration:
     def reset(self) -> None:
         for c in self.calibrators:
             c.reset()
+
+    def save(self, path: str | Path) -> Path:
+        """Write what every sensor's calibration has learnt (``egovip reconstruct
+        --calibration-out``): a later capture with the same sensors, worn the same way, starts
+        from it instead of from nothing (``load``)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {"format": np.array(CALIB_FORMAT), "sites": np.array(self.sites),
+                  "k": np.array(self.config.k)}
+        for i, c in enumerate(self.calibrators):
+            arrays.update({f"{i}/{k}": v for k, v in c.state_dict().items()})
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)
+        return path
+
+    def load(self, path: str | Path) -> None:
+        """Continue from a ``save`` file; its sites and k must be this rig's (one-line errors
+        naming the file otherwise)."""
+        path = require_file(path, "calibration file")
+        try:
+            data = dict(np.load(path, allow_pickle=False))
+        except Exception as e:
+            raise InputError(path, f"not a readable .npz file ({type(e).__name__})") from None
+        if str(data.get("format", "")) != CALIB_FORMAT:
+            raise InputError(path, f"not an egovip calibration file (format {CALIB_FORMAT!r})")
+        sites = [str(v) for v in data.get("sites", [])]
+        if sites != list(self.sites):
+            raise InputError(path, f"was saved for IMU sites {sites}, this rig has "
+                             f"{list(self.sites)}")
+        if int(data.get("k", -1)) != self.config.k:
+            raise InputError(path, f"was saved with k = {int(data.get('k', -1))}, this "
+                             f"calibration has k = {self.config.k}")
+        for i, c in enumerate(self.calibrators):
+            pre = f"{i}/"
+            c.load_state_dict({k[len(pre):]: v for k, v in data.items() if k.startswith(pre)},
+                              f"{path} sensor {sites[i]}")
 
     @property
     def R_W(self) -> np.ndarray:
