@@ -669,6 +669,11 @@ def test_saved_calibration_continues_exactly(tmp_path):
         ImuCalibration(default_rig(imus=8).imus, ImuCalibConfig(k=8)).load(path)
     with pytest.raises(InputError, match="k = 8"):
         ImuCalibration(rig.imus, ImuCalibConfig(k=200)).load(path)
+    bad = dict(np.load(path))
+    bad["0/R_W"] = np.full((3, 3), np.nan)
+    np.savez(tmp_path / "nan.npz", **bad)
+    with pytest.raises(InputError, match="non-finite"):
+        ImuCalibration(rig.imus, ImuCalibConfig(k=8)).load(tmp_path / "nan.npz")
     (tmp_path / "junk.npz").write_bytes(b"junk")
     with pytest.raises(InputError, match="junk"):
         ImuCalibration(rig.imus).load(tmp_path / "junk.npz")

@@ -331,6 +331,11 @@ def test_body_cue_network_gets_the_headset_and_hip_cues_online(cap8, gt_det, tmp
     path = str(export_onnx(model, tmp_path / "cues.onnx", metadata={"fps": cap8.fps}))
     with pytest.raises(InputError, match="floor"):
         Reconstructor(cap8.rig, _config("ours", orient_net=path, floor=FloorConfig(floor_z=None)))
+    # A floor above the headset is a clear error, not infinite features.
+    wrong = Reconstructor(cap8.rig, _config("ours", orient_net=path,
+                                             floor=FloorConfig(floor_z=5.0)), fps=cap8.fps)
+    with pytest.raises(InputError, match="floor"):
+        wrong.step(frame_from_capture(cap8, 0, gt_det.frame(0)))
     # Without a floor and without an explicit network, the shipped 72-feature one is used.
     no_floor = Reconstructor(cap8.rig, _config("ours", floor=FloorConfig(floor_z=None)))
     assert not no_floor._orient.body_cues and no_floor.features.n_features == 72
@@ -380,6 +385,8 @@ def test_a_saved_calibration_warm_starts_the_next_capture(cap8, gt_det, tmp_path
     err_cold = rotation_angle_deg(first_cold[0], true_rw).mean()
     err_warm = rotation_angle_deg(first_warm[0], true_rw).mean()
     assert err_warm < 0.5 * err_cold, (err_warm, err_cold)
+    with pytest.raises(InputError, match="no IMU calibration"):
+        Reconstructor(cap8.rig, _config("hg3d", calibration=str(path)))
     # The command line writes and reads the same file; hg3d has nothing to save.
     det_path = tmp_path / "det.npz"
     from egovip.vision.detector import save_detections

@@ -281,6 +281,10 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         if args.method == "dip":
             from egovip.baselines.dip import reconstruct_dip
 
+            if args.calibration_in or args.calibration_out:
+                raise InputError("--calibration-in/--calibration-out", "dip uses pre-calibrated "
+                                 "sensors: it has no IMU calibration to load or save")
+
             result = reconstruct_dip(cap, model=args.dip_model)
             if sender is not None:  # DIP sees 5 future frames: stream the finished result
                 from egovip.stream import stream_result

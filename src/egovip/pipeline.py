@@ -438,6 +438,9 @@ class Reconstructor:
         self.calib = ImuCalibration(mounts, cfg.imu_calib) if mounts else None
         self.body = BodyFit(None, cfg.body_fit)
         self.legs = LegLengthFromFloor(cfg.floor)
+        if cfg.calibration and self.calib is None:
+            raise InputError("--calibration-in", f"method {cfg.method!r} has no IMU calibration "
+                             "to start from a saved one")
         self._orient = orient_net
         if cfg.method == "ours" and self._orient is None:
             from egovip.fusion.orient_net import OrientationNetwork
@@ -614,6 +617,9 @@ class Reconstructor:
         floor_z = float(self.config.floor.floor_z)
         p_head = np.asarray(frame.T_world_head, float)[:3, 3]
         H = self._standing_height if self._standing_height else p_head[2] - floor_z
+        if not H > 0.2:
+            raise InputError("FloorConfig.floor_z", f"the headset is {H:.2f} m over the floor "
+                             f"z = {floor_z}: the body cues need the real floor height")
         if valid[_HIPS].all():
             self._hip_height = float(joints[_HIPS, 2].mean()) - floor_z
         hip = self._hip_height if self._hip_height is not None else _HIP_RATIO_STANDING * H

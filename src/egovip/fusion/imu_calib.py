@@ -191,6 +191,11 @@ class ImuOffsetCalibrator:
             if arrays[a].shape != shape:
                 raise InputError(source, f"array {a.lstrip('_')!r} must be {shape} (k = {k}), "
                                  f"got {arrays[a].shape}")
+        for a, v in arrays.items():  # the distance matrix holds inf for unused clusters
+            if np.isnan(v).any() or (a != "_D" and not np.isfinite(v).all()):
+                raise InputError(source, f"array {a.lstrip('_')!r} has non-finite values")
+        if not all(np.isfinite(float(v)) for v in scalars.values()):
+            raise InputError(source, "non-finite counts or weights")
         if not 0 <= int(scalars["_n"]) <= k:
             raise InputError(source, f"cluster count {scalars['_n']} is not in [0, {k}]")
         for a, v in arrays.items():

@@ -684,6 +684,8 @@ def load_augment_config(path: str | Path) -> OrientAugmentConfig:
             v = tuple(float(x) for x in v) if ok else v
         else:
             ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if ok and isinstance(default, int):
+                ok = float(v).is_integer()  # a frame count, not a fraction
             v = type(default)(v) if ok else v
         if not ok or (isinstance(v, float) and not np.isfinite(v)):
             raise InputError(str(path), f"field {k!r} must be like {default!r}, got {d[k]!r}")
