@@ -164,3 +164,49 @@ def test_synth_from_an_asf_amc_file(tmp_path):
     c = cap.load(out)
     assert c.n_frames == 30
     assert c.meta["source"]["motion"]["preset"] == "cmu"
+
+
+def _stance_ankle_heights(body, rest, motion) -> np.ndarray:
+    """Ankle heights in the frames where the ankle moves slower than 5 cm/s, after the
+    synthesizer's floor offset."""
+    from egovip.sim.synth import floor_offset
+
+    m = motion.retarget(rest.bone_lengths)
+    m.root_pos[:, 2] -= floor_offset(body, rest, m)
+    J = body.pose_batch(rest, m.root_pos, m.root_rot, m.bone_rot, with_vertices=False).joints
+    out = []
+    for s in ("l", "r"):
+        a = J[:, sk.J[f"{s}_ankle"]]
+        speed = np.r_[np.inf, np.linalg.norm(np.diff(a, axis=0), axis=-1) * m.fps]
+        out.append(a[speed < 0.05, 2])
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_floor_offset_stands_a_planted_foot_like_the_rest_pose(body, seed):
+    """A planted foot's ankle is as high as in the body's rest pose (standing flat on the
+    floor): the floor offset ignores the toes, which a rigid foot dips under the ball of the
+    foot at push-off. Measured: 0.6 mm off for the built-in walk; a Bandai walk 1-2 mm (its
+    flat foot is 0.6 degrees off egovip's), against 7-8 cm before its toe point was fixed."""
+    from egovip.body import Shape
+    from egovip.motion import load_any
+    from egovip.paths import shared_data_dir
+    from egovip.sim.synth import contact_vertices
+
+    rest = body.rest(Shape.random(np.random.default_rng(seed)))
+    ankle_rest = rest.joints[sk.J["l_ankle"], 2]
+    keep = contact_vertices(body, rest)
+    toes = np.setdiff1d(np.arange(body.n_vertices), keep)
+    feet = np.isin(body.vertex_part[toes], [sk.P["l_foot"], sk.P["r_foot"]])
+    assert len(toes) > 100 and feet.all()  # only foot vertices, ahead of the toe joints
+    assert (rest.vertices[toes, 1] > rest.joints[sk.J["l_toe"], 1] - 1e-9).all()
+    assert rest.vertices[keep, 2].min() < 1e-3  # the rest body's soles touch the floor
+    walk = _stance_ankle_heights(body, rest, load_any("walk", seconds=4.0, seed=seed))
+    assert len(walk) > 20
+    assert abs(np.median(walk) - ankle_rest) < 0.003
+    folder = shared_data_dir()
+    if folder is not None:
+        clip = load_any(str(folder / "dataset-2_walk_normal_001.bvh")).resample(30.0)
+        bandai = _stance_ankle_heights(body, rest, clip)
+        assert len(bandai) > 20
+        assert abs(np.median(bandai) - ankle_rest) < 0.01

@@ -23,6 +23,7 @@ from egovip.motion.base import Motion
 from egovip.motion.bvh import read_bvh
 from egovip.motion.importer import R_ZUP_YUP, load_motion, motion_info, read_source, retarget
 from egovip.motion.mapping import MAPPED_JOINTS, mapped_points, resolve_mapping
+from egovip.motion.procedural import FOOT_REST_PITCH
 from egovip.paths import shared_data_dir
 
 # --------------------------------------------------------------------------------------------
@@ -696,6 +697,7 @@ class ClipStats:
     root_end_xy: np.ndarray
     rigid_twist_drift: float  # max over RIGID_BONES of the angle of K(t) K(0)^T
     rest_rule_error: float  # angle between frame-0 bone frames and the rest rule
+    stance_foot_pitch_deg: np.ndarray  # foot bone pitch (down) in frames its ankle is still
 
 
 def _clip_stats(path: Path) -> ClipStats:
@@ -735,7 +737,21 @@ def _clip_stats(path: Path) -> ClipStats:
         root_end_xy=m.root_pos[-1, :2],
         rigid_twist_drift=drift,
         rest_rule_error=float(relative_angle(rest, m.bone_rot[0]).max()),
+        stance_foot_pitch_deg=_stance_foot_pitch(J, m.fps),
     )
+
+
+def _stance_foot_pitch(J: np.ndarray, fps: float) -> np.ndarray:
+    """Pitch below horizontal (degrees) of each foot bone in the frames where its ankle moves
+    slower than 5 cm/s (a planted foot)."""
+    out = []
+    for s in ("l", "r"):
+        a, t = J[:, sk.J[f"{s}_ankle"]], J[:, sk.J[f"{s}_toe"]]
+        d = t - a
+        pitch = np.degrees(np.arcsin(-d[:, 2] / np.linalg.norm(d, axis=-1)))
+        speed = np.r_[np.inf, np.linalg.norm(np.diff(a, axis=0), axis=-1) * fps]
+        out.append(pitch[speed < 0.05])
+    return np.concatenate(out)
 
 
 @pytest.fixture(scope="module")
@@ -791,6 +807,21 @@ def test_bandai_floor(bandai):
     low = np.concatenate([s.lowest_foot_m for s in walking])
     assert np.mean(low <= 0.03) >= 0.995
     assert low.max() < 0.05
+
+
+def test_bandai_flat_foot_is_egovip_flat_foot(bandai):
+    """A planted Bandai foot points 39.6 degrees down from the ankle to its Toes joint; the
+    preset's toe point (``mapping.BANDAI_FOOT_FLAT_PITCH_DEG``) makes it egovip's flat foot,
+    ``FOOT_REST_PITCH`` (16.5 degrees), so synthetic bodies stand on their soles, not on
+    their toes. Measured over the 90 walking clips: median 16.49, quartiles 16.49 / 16.49,
+    5th percentile 15.9 degrees (the toe joint mapped to Toes_*: 39.6 degrees)."""
+    walking = [s for s in bandai if any(w in s.name for w in WALKING)]
+    pitch = np.concatenate([s.stance_foot_pitch_deg for s in walking])
+    assert len(pitch) > 5000
+    flat = np.degrees(-FOOT_REST_PITCH)
+    assert abs(np.median(pitch) - flat) < 0.2
+    q25, q75 = np.percentile(pitch, [25, 75])
+    assert flat - 1.0 < q25 and q75 < flat + 1.0
 
 
 def test_bandai_walks_the_right_way(bandai):

@@ -28,6 +28,7 @@ import numpy as np
 
 from egovip import skeleton as sk
 from egovip.errors import InputError, load_json, require_file
+from egovip.motion.procedural import FOOT_REST_PITCH
 
 log = logging.getLogger(__name__)
 
@@ -99,9 +100,29 @@ class Preset:
     signature: tuple[str, ...] = ()
 
 
+#: The Bandai foot: ``Toes_L`` / ``Toes_R`` sit 11.7543 cm along local +x / -x of
+#: ``Foot_L`` / ``Foot_R``, and the line from the ankle to them points 39.6 degrees down
+#: whenever a foot stands flat (median and 5th percentile of 6,897 flat-stance frames of 40
+#: walking clips: the foot is rigid then). egovip's flat foot points ``FOOT_REST_PITCH``
+#: (16.5 degrees) down, as anny's does, so mapping the toe to ``Toes_*`` stood every body on
+#: its toes, the ankle 13-15 cm over the floor. The preset's toe is therefore a point fixed
+#: in the ``Foot_*`` frame: the ``Toes_*`` offset turned up by the difference about the
+#: foot's lateral axis (local y), so a flat Bandai foot is a flat egovip foot.
+BANDAI_FOOT_FLAT_PITCH_DEG = 39.6
+BANDAI_TOE_CM = 11.7543
+
+
+def _bandai_toe(side: str) -> Point:
+    a = np.radians(BANDAI_FOOT_FLAT_PITCH_DEG) + FOOT_REST_PITCH
+    sign = 1.0 if side == "L" else -1.0
+    off = sign * BANDAI_TOE_CM * np.array([np.cos(a), 0.0, np.sin(a)])
+    return Point(f"Foot_{side}", tuple(float(v) for v in off))
+
+
 #: Bandai-Namco-Research-Motiondataset (``/work/shared/data/bandai_bvh``). Its Head End
 #: Site is (10, 0, 0) cm in 10 files and zero in the others; the preset uses the point
-#: (10, 0, 0) of the Head frame in every file so all clips have the same head bone.
+#: (10, 0, 0) of the Head frame in every file so all clips have the same head bone. The
+#: toes are points of the foot frames (see ``BANDAI_FOOT_FLAT_PITCH_DEG``).
 BANDAI = Preset(
     "bandai",
     {
@@ -119,8 +140,8 @@ BANDAI = Preset(
         "r_knee": ("LowerLeg_R",),
         "l_ankle": ("Foot_L",),
         "r_ankle": ("Foot_R",),
-        "l_toe": ("Toes_L",),
-        "r_toe": ("Toes_R",),
+        "l_toe": (_bandai_toe("L"),),
+        "r_toe": (_bandai_toe("R"),),
     },
     signature=("Chest", "Shoulder_L", "Shoulder_R", "joint_Root"),
 )

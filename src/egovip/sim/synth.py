@@ -178,6 +178,34 @@ def _sensor_positions(rig, joints: np.ndarray, bone_rot: np.ndarray, lengths: np
     return np.stack(pos, 1), np.stack(rots, 1), np.stack(mounts)
 
 
+def floor_offset(body, rest, motion: Motion, step: int = 5) -> float:
+    """Height of the lowest skin point that may touch the floor (``contact_vertices``) over
+    every ``step``-th frame of ``motion`` (retargeted to ``rest``): subtracting it from the
+    root height puts the body on z = 0.
+
+    Motions put their lowest foot joint centre on the floor, and the skin is 2-7 cm under
+    the ankles and toes. The toes do not count: egovip's foot is one rigid bone, so at
+    push-off, where a real foot bends at the ball, anny's toes dip under the ball's height,
+    and letting them touch the floor would float every flat-foot frame (by 2-3 cm in the
+    Bandai walks)."""
+    probe = np.arange(0, motion.n_frames, max(1, int(step)))
+    keep = contact_vertices(body, rest)
+    skin = body.pose_batch(
+        rest, motion.root_pos[probe], motion.root_rot[probe], motion.bone_rot[probe]
+    ).vertices
+    return float(skin[:, keep, 2].min())
+
+
+def contact_vertices(body, rest) -> np.ndarray:
+    """Indices of the vertices that may touch the floor: all but the toes, the foot vertices
+    in front of their toe joint (the ball of the foot) in the rest pose, which faces +y."""
+    toes = np.zeros(body.n_vertices, bool)
+    for side in ("l", "r"):
+        foot = body.vertex_part == sk.P[f"{side}_foot"]
+        toes |= foot & (rest.vertices[:, 1] > rest.joints[sk.J[f"{side}_toe"], 1])
+    return np.flatnonzero(~toes)
+
+
 def simulate(
     motion: Motion,
     config: SynthConfig | None = None,
@@ -219,12 +247,8 @@ def simulate(
                          "a capture needs at least 3")
     m = m.retarget(rest.bone_lengths)
     T = m.n_frames
-    # Motions put the lowest foot joint centre on the floor; the skin is below the joints
-    # (2-7 cm under the toes and ankles). Lift the clip so that its lowest sole point, over a
-    # subsample of frames, touches z = 0.
-    probe = np.arange(0, T, 5)
-    soles = body.pose_batch(rest, m.root_pos[probe], m.root_rot[probe], m.bone_rot[probe]).vertices
-    m.root_pos[:, 2] -= float(soles[..., 2].min())
+    # Motions put the lowest foot joint centre on the floor; the skin is below the joints.
+    m.root_pos[:, 2] -= floor_offset(body, rest, m)
 
     # Head rotation jitter (paper 3.2) on the head bone, smooth in time.
     bone_rot = m.bone_rot.copy()
