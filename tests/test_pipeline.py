@@ -401,3 +401,111 @@ def test_a_saved_calibration_warm_starts_the_next_capture(cap8, gt_det, tmp_path
                  "--detections", str(det_path), "--no-shape", "--calibration-out",
                  str(tmp_path / "x.npz")]) == 2
     assert "no IMU calibration" in capsys.readouterr().err
+
+
+def _leg_fk_ankles(joints, R, lengths):
+    """(2, 3) forward-kinematics ankles (l, r) from the hips and limb rotations."""
+    out = []
+    for s in "lr":
+        th, ll = sk.LIMB_BONES.index(f"{s}_thigh"), sk.LIMB_BONES.index(f"{s}_lower_leg")
+        out.append(joints[sk.J[f"{s}_hip"]] + lengths[sk.B[f"{s}_thigh"]] * R[th][:, 1]
+                   + lengths[sk.B[f"{s}_lower_leg"]] * R[ll][:, 1])
+    return np.stack(out)
+
+
+def test_plant_feet_puts_a_planted_ankle_on_the_floor_and_keeps_the_thigh_heading():
+    """Known geometry: a leg whose ankle would be under the floor, or the lower leg within
+    the band, gets its thigh turned in its vertical plane until the ankle is exactly
+    ankle_height_m over the floor; the heading, twist axis orthonormality, the lower legs
+    and every leg that is not planted stay as they are."""
+    from egovip.geometry import axis_angle
+    from egovip.pipeline import FloorConfig, FootContactConfig, plant_feet
+
+    lengths = sk.DEFAULT_BONE_LENGTHS.copy()
+    J = np.zeros((sk.K, 3))
+    J[sk.J["l_hip"]] = [-0.1, 0.0, 0.75]
+    J[sk.J["r_hip"]] = [0.1, 0.0, 0.75]
+    down = sk.frame_from_direction(np.array([[0.0, 0.0, -1.0]]), np.array([[0.0, 1.0, 0.0]]))[0]
+    R = np.tile(np.eye(3), (8, 1, 1))
+    for b in sk.LIMB_BONES:
+        R[sk.LIMB_BONES.index(b)] = down
+    tilt = lambda deg: axis_angle(np.array([1.0, 0.0, 0.0]), np.radians(deg)) @ down  # noqa: E731
+    l_th, r_th = sk.LIMB_BONES.index("l_thigh"), sk.LIMB_BONES.index("r_thigh")
+    R[l_th] = tilt(30.0)
+    R[r_th] = tilt(-45.0)
+    valid = np.zeros(sk.K, bool)
+    valid[[sk.J["l_hip"], sk.J["r_hip"]]] = True
+    floor = FloorConfig(floor_z=0.0, ankle_height_m=0.08)
+    z0 = 0.08
+    before = _leg_fk_ankles(J, R, lengths)
+    # Thighs 30 and 45 degrees from vertical, hips at 0.75 m: both ankles are under the
+    # target height, so both are lifted.
+    assert (before[:, 2] < z0).all()
+    out, planted = plant_feet(J, valid, R, np.ones(8, bool), lengths, floor, FootContactConfig())
+    after = _leg_fk_ankles(J, out, lengths)
+    assert planted.all()
+    np.testing.assert_allclose(after[:, 2], z0, atol=1e-9)
+    for i, d0 in ((l_th, R[l_th][:, 1]), (r_th, R[r_th][:, 1])):
+        d1 = out[i][:, 1]
+        h0, h1 = d0[:2] / np.linalg.norm(d0[:2]), d1[:2] / np.linalg.norm(d1[:2])
+        np.testing.assert_allclose(h1, h0, atol=1e-9)  # heading kept
+        np.testing.assert_allclose(out[i] @ out[i].T, np.eye(3), atol=1e-9)
+    others = [k for k in range(8) if k not in (l_th, r_th)]
+    assert np.array_equal(out[others], R[others])
+    # Hips higher: the left ankle 3 cm over the target is the lower one (band 5 cm), the
+    # right one is higher still and stays; gain 0.5 closes half the gap.
+    J2 = J.copy()
+    J2[[sk.J["l_hip"], sk.J["r_hip"]], 2] = 0.75 + (z0 - before[0, 2]) + 0.03
+    b2 = _leg_fk_ankles(J2, R, lengths)
+    assert b2[0, 2] - z0 == pytest.approx(0.03) and b2[1, 2] > b2[0, 2]
+    out2, planted2 = plant_feet(J2, valid, R, np.ones(8, bool), lengths, floor,
+                                FootContactConfig(gain=0.5))
+    assert planted2.tolist() == [True, False]
+    assert _leg_fk_ankles(J2, out2, lengths)[0, 2] == pytest.approx(z0 + 0.015, abs=1e-9)
+    assert np.array_equal(out2[r_th], R[r_th])
+    _, p3 = plant_feet(J2, valid, R, np.ones(8, bool), lengths, floor, FootContactConfig(band_m=0.02))
+    assert not p3.any()  # 3 cm over the target is outside a 2 cm band
+    # A seen knee, no floor, or the rule off: nothing changes.
+    seen = valid.copy()
+    seen[[sk.J["l_knee"], sk.J["r_knee"]]] = True
+    for args in ((J, seen, floor, FootContactConfig()),
+                 (J, valid, FloorConfig(floor_z=None), FootContactConfig()),
+                 (J, valid, floor, FootContactConfig(enabled=False))):
+        o, p = plant_feet(args[0], args[1], R, np.ones(8, bool), lengths, args[2], args[3])
+        assert np.array_equal(o, R) and not p.any()
+    with pytest.raises(InputError, match="gain"):
+        FootContactConfig(gain=1.5)
+
+
+def test_plant_feet_repairs_a_thigh_elevation_error_while_a_foot_is_planted(cap8):
+    """The true joints and leg rotations of the walk with both thighs pitched 10 degrees:
+    in the frames where a true foot is planted the rule takes the ankle error under a third
+    (measured: 5.8 -> 1.1 cm; over all frames 5.8 -> 2.3 cm)."""
+    from egovip.geometry import axis_angle
+    from egovip.pipeline import FloorConfig, FootContactConfig, plant_feet
+
+    gt = cap8.groundtruth
+    joints, R_true, lengths = gt["joints"], gt["bone_rot"], gt["bone_lengths"]
+    ankles = [sk.J["l_ankle"], sk.J["r_ankle"]]
+    z_true = joints[:, ankles, 2]
+    floor = FloorConfig(floor_z=0.0, ankle_height_m=float(np.quantile(z_true, 0.05)))
+    valid = np.ones(sk.K, bool)
+    valid[[sk.J[n] for n in ("l_knee", "r_knee", "l_ankle", "r_ankle")]] = False
+    err_b, err_a, planted_true = [], [], []
+    for t in range(cap8.n_frames):
+        R = R_true[t].copy()
+        for s in "lr":
+            i = sk.LIMB_BONES.index(f"{s}_thigh")
+            axis = np.cross(R[i][:, 1], [0.0, 0.0, 1.0])
+            R[i] = axis_angle(axis / np.linalg.norm(axis), np.radians(10.0)) @ R[i]
+        out, _ = plant_feet(joints[t], valid, R, np.ones(8, bool), lengths, floor,
+                            FootContactConfig())
+        err_b.append(np.linalg.norm(_leg_fk_ankles(joints[t], R, lengths) - joints[t, ankles], axis=-1))
+        err_a.append(np.linalg.norm(_leg_fk_ankles(joints[t], out, lengths) - joints[t, ankles], axis=-1))
+        planted_true.append(z_true[t] < floor.ankle_height_m + 0.01)
+    err_b, err_a, planted_true = map(np.asarray, (err_b, err_a, planted_true))
+    assert planted_true.mean() > 0.3
+    before, after = err_b[planted_true].mean(), err_a[planted_true].mean()
+    assert before > 0.05
+    assert after < before / 3, (before, after)
+    assert err_a.mean() < err_b.mean()
