@@ -21,8 +21,6 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``oracle-rw``: the IMU offsets ``R^W`` replaced by the truth (perfect calibration, 4.4).
 * ``oracle-upper``: the orientation network's upper bones replaced by the truth (4.5).
 * ``oracle-spine``: the hips pulled to the true spine length instead of the stature cue's.
-* ``no-contact``: no planted feet (``FootContactConfig.enabled``); ``band=0.1`` /
-  ``gain=0.5`` set the rule's ``band_m`` / ``gain``.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 """
@@ -41,13 +39,7 @@ from egovip.evaluate import frame_errors, summarize
 from egovip.fusion.imu_calib import ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
-from egovip.pipeline import (
-    FloorConfig,
-    FootContactConfig,
-    Reconstructor,
-    ReconstructorConfig,
-    StatureConfig,
-)
+from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig, StatureConfig
 from egovip.vision.detector import (
     GroundTruthDetector,
     GroundTruthNoise,
@@ -68,9 +60,7 @@ def without_depth_scale(det, rig):
     return det
 
 KNOWN = {"base", "no-prior", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
-         "infer", "oracle-rw", "oracle-upper", "oracle-spine", "no-contact"}
-#: Variant parts ``name=value`` that set a FootContactConfig field.
-CONTACT_FIELDS = {"band": "band_m", "gain": "gain"}
+         "infer", "oracle-rw", "oracle-upper", "oracle-spine"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -102,13 +92,6 @@ class _TrueUpperBones:
 
 def run_variant(folder: Path, variant: str, method: str, detections: str) -> dict:
     parts = set(variant.split("+"))
-    contact = {"enabled": "no-contact" not in parts}
-    for p in [p for p in parts if "=" in p]:
-        key, value = p.split("=", 1)
-        if key not in CONTACT_FIELDS:
-            raise SystemExit(f"unknown variant setting {key!r}; known: {sorted(CONTACT_FIELDS)}")
-        contact[CONTACT_FIELDS[key]] = float(value)
-        parts.discard(p)
     unknown = parts - KNOWN
     if unknown:
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
@@ -119,7 +102,6 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
                                   **({"hip_rescale_gain": 0.0} if "no-hip-rescale" in parts
                                      else {})),
         floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(),
-        foot_contact=FootContactConfig(**contact),
         stature=StatureConfig(enabled="no-stature" not in parts))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):

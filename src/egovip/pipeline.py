@@ -58,7 +58,7 @@ from egovip.fusion.orient_data import (
     UPPER_TIP,
     OrientFeatureBuilder,
 )
-from egovip.geometry import normalize, rotation_between
+from egovip.geometry import normalize
 from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
 
 log = logging.getLogger(__name__)
@@ -115,33 +115,6 @@ class FloorConfig:
 
 
 @dataclass(frozen=True)
-class FootContactConfig:
-    """Planted feet from the floor (egovip addition; docs/pipeline.md).
-
-    The thighs are almost never seen (2-4 % of the frames), so an unseen knee and ankle hang
-    from the orientation network's thigh and the lower leg's IMU. Where the floor is known
-    (``FloorConfig.floor_z``), a foot that stands on it fixes the thigh's elevation: with the
-    hip, the lower leg's direction and both lengths, the ankle must be ``ankle_height_m``
-    above the floor. Per frame and leg (knee and ankle unseen), the forward-kinematics
-    ankle height ``z`` is compared with that target ``z0``: a leg is taken as planted when
-    ``z < z0`` (a foot under the floor is always wrong) or when it is the lower of the two
-    and ``z < z0 + band_m``. A planted leg's thigh is turned in its vertical plane (its
-    heading kept) so that ``gain`` of the gap closes. Needs ``FloorConfig.floor_z``."""
-
-    enabled: bool = True
-    band_m: float = 0.05
-    """How far above the target the lower ankle may be and still count as planted."""
-    gain: float = 1.0
-    """Fraction of the height gap a planted leg's thigh closes (0: off)."""
-
-    def __post_init__(self) -> None:
-        if not (np.isfinite(self.band_m) and self.band_m >= 0):
-            raise InputError("FootContactConfig", f"band_m must be >= 0, got {self.band_m}")
-        if not 0.0 <= self.gain <= 1.0:
-            raise InputError("FootContactConfig", f"gain must be in [0, 1], got {self.gain}")
-
-
-@dataclass(frozen=True)
 class StatureConfig:
     """Hip depth from the wearer's stature (egovip addition; docs/pipeline.md).
 
@@ -177,7 +150,6 @@ class ReconstructorConfig:
     imu_calib: ImuCalibConfig = field(default_factory=ImuCalibConfig)
     body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
     floor: FloorConfig = field(default_factory=FloorConfig)
-    foot_contact: FootContactConfig = field(default_factory=FootContactConfig)
     stature: StatureConfig = field(default_factory=StatureConfig)
     infer_hidden_middle: bool = False
     """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
@@ -424,48 +396,6 @@ class LegLengthFromFloor:
         return out
 
 
-def plant_feet(joints: np.ndarray, valid: np.ndarray, bone_rot: np.ndarray,
-               bone_given: np.ndarray, lengths: np.ndarray, floor: FloorConfig,
-               config: FootContactConfig) -> tuple[np.ndarray, np.ndarray]:
-    """:class:`FootContactConfig`'s rule for one frame: returns the limb rotations (8, 3, 3)
-    with the thighs of planted legs turned, and which legs (l, r) were planted.
-
-    ``joints`` (13, 3) world, ``valid`` (13,) joints measured this frame, ``bone_rot``
-    (8, 3, 3) ``skeleton.LIMB_BONES`` rotations, ``bone_given`` (8,), ``lengths`` (16,)."""
-    out = np.array(bone_rot, dtype=float)
-    planted = np.zeros(2, bool)
-    if not config.enabled or config.gain <= 0 or floor.floor_z is None:
-        return out, planted
-    z0 = float(floor.floor_z) + floor.ankle_height_m
-    legs = []
-    for k, (hip, b_th, b_ll, i_th, i_ll) in enumerate(_LEGS):
-        side = "lr"[k]
-        if not (valid[hip] and bone_given[i_th] and bone_given[i_ll]):
-            continue
-        if valid[sk.J[f"{side}_knee"]] or valid[sk.J[f"{side}_ankle"]]:
-            continue
-        d_th, d_ll = out[i_th][:, 1], out[i_ll][:, 1]
-        if not (np.all(np.isfinite(d_th)) and np.all(np.isfinite(d_ll))):
-            continue
-        z = joints[hip, 2] + lengths[b_th] * d_th[2] + lengths[b_ll] * d_ll[2]
-        legs.append((z, k, hip, b_th, b_ll, i_th, i_ll))
-    lowest = min((leg[0] for leg in legs), default=np.inf)
-    for z, k, hip, b_th, b_ll, i_th, i_ll in legs:
-        if not (z < z0 or (z == lowest and z < z0 + config.band_m)):
-            continue
-        target = z + config.gain * (z0 - z)
-        d = out[i_th][:, 1]
-        c = (target - joints[hip, 2] - lengths[b_ll] * out[i_ll][2, 1]) / lengths[b_th]
-        c = float(np.clip(c, -1.0, 1.0))
-        h = np.array([d[0], d[1], 0.0])
-        if np.linalg.norm(h) < 1e-6:
-            continue  # a vertical thigh: no heading to keep, and nothing to gain
-        new = np.sqrt(1.0 - c * c) * normalize(h) + np.array([0.0, 0.0, c])
-        out[i_th] = rotation_between(d, new) @ out[i_th]
-        planted[k] = True
-    return out, planted
-
-
 class Reconstructor:
     """The online pipeline. ``reset()`` between sequences, ``step(frame) -> BodyState``.
 
@@ -655,9 +585,6 @@ class Reconstructor:
         lengths = mv.bone_lengths
         if bone_given.any():
             lengths = self.legs.step(J, mv.valid, bone_rot, bone_given, lengths)
-            if self.method != "hg3d":
-                bone_rot, _ = plant_feet(J, fit_valid, bone_rot, bone_given, lengths,
-                                         self.config.floor, self.config.foot_contact)
         state = self.body.step(J, fit_valid, bone_rot if bone_given.any() else None,
                                bone_given if bone_given.any() else None, lengths)
         state.observed = state.observed & mv.valid  # an inferred elbow / knee was not seen
