@@ -343,6 +343,31 @@ def test_bone_length_prior_fills_the_legs_from_the_measured_bones():
     assert errs["prior"] < 0.5 * errs["paper"] and errs["prior"] < 0.012
 
 
+@pytest.mark.parametrize("weight", [1.0, 300.0])
+def test_bone_length_running_mean_counts_the_prior_length_prior_weight_times(weight):
+    """Oracle: with exact detections of a forearm 15 % longer than the default body, after
+    n measurements the length is (w l0 + n l_true) / (w + n), l0 the prior's value at the
+    first measurement and w ``length_prior_weight``."""
+    true = sk.DEFAULT_BONE_LENGTHS.copy()
+    b = sk.B["l_forearm"]
+    true[b] *= 1.15
+    gt = sequence(("arm_raise_side",), seconds=3.0, lengths=true)
+    dets = simulated_detections(gt, RIG, 0, **NO_NOISE)
+    fusion = MultiViewFusion(RIG, MultiViewConfig(length_prior_weight=weight))
+    dets[0].visible[:, sk.J["l_wrist"]] = False  # frame 0 sets the scale, not the forearm
+    fusion.step(dets[0], gt["T_world_head"][0])
+    assert fusion._s.length_count[b] == 0
+    l0 = fusion.bone_lengths[b]
+    for t in range(1, len(dets)):
+        fusion.step(dets[t], gt["T_world_head"][t])
+    n = fusion._s.length_count[b]
+    assert n > 30 and abs(l0 - true[b]) > 0.02
+    expected = (weight * l0 + n * true[b]) / (weight + n)
+    assert abs(fusion.bone_lengths[b] - expected) < 0.002, (fusion.bone_lengths[b], expected)
+    with pytest.raises(InputError, match="length_prior_weight"):
+        MultiViewConfig(length_prior_weight=0.5)
+
+
 def test_multiview_rejects_bad_input(arms):
     fusion = MultiViewFusion(RIG)
     det = simulated_detections(arms, RIG, 0, **NO_NOISE)[0]

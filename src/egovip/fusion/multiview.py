@@ -54,7 +54,8 @@ into one 3D position per joint in the headset frame, then in the world with ``T_
    (raw detections against the fused parent, gated to ``length_gate`` of the current value;
    the mean's count is capped at ``length_window``, so it forgets slowly). egovip addition
    (``length_prior``): a bone with fewer than ``length_prior_count`` measurements takes the
-   body-model prior's conditional mean given the measured bones (``fusion.bone_prior``).
+   body-model prior's conditional mean given the measured bones (``fusion.bone_prior``), and
+   in a measured bone's running mean the prior's value counts ``length_prior_weight`` times.
 4. Joints that no view detected are not estimated (``valid`` False, NaN): the body fit fills
    them by forward kinematics (4.6) and feeds the full set back as the next frame's
    ``X_{t-1}`` (``step(..., prev_joints_world=...)``).
@@ -406,7 +407,15 @@ class MultiViewConfig:
     length_prior_count: int = 20
     """Measurements after which a bone counts as known to the prior's conditional mean of
     the unmeasured bones. A bone measured at least once keeps its running mean, which
-    starts from the prior's value (counted once, as the paper's rest length is)."""
+    starts from the prior's value, counted ``length_prior_weight`` times."""
+    length_prior_weight: float = 300.0
+    """How many measurements the prior's value counts as in a bone's running mean (with
+    ``length_prior``; without it the scaled rest length counts once, as in the paper). The
+    detections' bone lengths are biased (a knee 7-12 cm off moved a thigh by 10 cm within
+    a few frames): on the validation captures weights 1 / 5 / 20 / 150 / 300 / 2000 gave
+    ``ours8`` 4.42 / 4.25 / 4.09 / 3.97 / 3.96 / 3.96 cm (docs/results.md). With the count
+    capped at ``length_window`` the measurements never outweigh the prior more than
+    ``length_window / length_prior_weight`` to one."""
     hip_rescale_gain: float = 0.7
     """How far the hips move toward the expected spine length when one is given
     (``MultiViewFusion.spine_target_m``); 0: never. In inverse-variance terms
@@ -432,6 +441,9 @@ class MultiViewConfig:
             raise InputError("MultiViewConfig", f"iterations must be >= 1, got {self.iterations}")
         if self.rest_bone_lengths is not None and len(self.rest_bone_lengths) != len(sk.BONES):
             raise InputError("MultiViewConfig", f"rest_bone_lengths needs {len(sk.BONES)} values")
+        if not (np.isfinite(self.length_prior_weight) and self.length_prior_weight >= 1.0):
+            raise InputError("MultiViewConfig", "length_prior_weight must be a number >= 1, "
+                             f"got {self.length_prior_weight}")
 
     def weights(self) -> np.ndarray:
         """(13, 3) per joint (w_d, w_l, w_t)."""
@@ -689,7 +701,8 @@ class MultiViewFusion:
             first = b[s.length_count[b] == 0]
             s.lengths[first] = current[first]
         n = np.minimum(s.length_count[b] + 1.0, float(self.config.length_window))
-        s.lengths[b] += (meas[ok] - s.lengths[b]) / (n + 1.0)  # the rest value counts once
+        w0 = self.config.length_prior_weight if self.prior is not None else 1.0
+        s.lengths[b] += (meas[ok] - s.lengths[b]) / (n + w0)  # the start value counts w0 times
         s.length_count[b] = n
         s.prior_cache = None
 
