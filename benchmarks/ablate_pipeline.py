@@ -12,6 +12,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 
 * ``base``: the shipped configuration.
 * ``no-prior``: bone lengths by the paper's rule (``MultiViewConfig.length_prior=False``).
+* ``prior-once``: the prior's value counts once in a bone's running mean, not
+  ``length_prior_weight`` (300) times.
 * ``no-floor``: no leg lengths from the floor (``FloorConfig.floor_z=None``).
 * ``no-stature``: no hip depth from the headset height (``StatureConfig.enabled``); the
   cached detections keep their wearer-scale depth correction (add ``no-depth-scale``).
@@ -59,7 +61,7 @@ def without_depth_scale(det, rig):
     det.depth_factor = np.ones_like(det.depth)
     return det
 
-KNOWN = {"base", "no-prior", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
+KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
          "infer", "oracle-rw", "oracle-upper", "oracle-spine"}
 
 
@@ -100,6 +102,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
         infer_hidden_middle="infer" in parts,
         multiview=MultiViewConfig(length_prior="no-prior" not in parts,
                                   **({"hip_rescale_gain": 0.0} if "no-hip-rescale" in parts
+                                     else {}),
+                                  **({"length_prior_weight": 1.0} if "prior-once" in parts
                                      else {})),
         floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(),
         stature=StatureConfig(enabled="no-stature" not in parts))
