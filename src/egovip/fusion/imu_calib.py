@@ -62,6 +62,9 @@ from egovip.sim.imu import heading_reset
 
 log = logging.getLogger(__name__)
 
+#: The world's up axis (the gravity pair's world direction).
+_UP = np.array([0.0, 0.0, 1.0])
+
 #: Format tag of a saved calibration (``ImuCalibration.save``).
 CALIB_FORMAT = "egovip-imu-calibration/1"
 
@@ -164,6 +167,7 @@ class ImuOffsetCalibrator:
         self._B_hinge = np.zeros((3, 3))
         self._hinge_w = 0.0
         self._dirty = False
+        self._H_stale = False  # _H is the clusters' Wahba matrix (none yet: zero)
 
     # -- state ----------------------------------------------------------------------------
     _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge")
@@ -206,6 +210,7 @@ class ImuOffsetCalibrator:
         n = self._n
         self._tree = cKDTree(self._x[:n]) if self.config.nn == "kdtree" and n else None
         self._dirty = False
+        self._H_stale = True  # recompute the clusters' matrix from the loaded clusters
 
     @property
     def R_W(self) -> np.ndarray:
@@ -305,6 +310,7 @@ class ImuOffsetCalibrator:
                 self._set(c_min, x)
         self.n_samples += 1
         self.n_merged += merged
+        self._H_stale = True
         self._solve()
         return merged
 
@@ -346,24 +352,27 @@ class ImuOffsetCalibrator:
 
     def _solve(self) -> None:
         """Eq. 10 over the cluster pairs (weights = counts), plus the prior pseudo-pairs and
-        the gravity pair."""
+        the gravity pair. The Wahba matrix is a sum of weighted outer products
+        ``w d^V d^I^T``: the clusters' part ``_H`` is recomputed only when the clusters have
+        changed (gravity and hinge samples arrive every frame, cluster changes do not); the
+        prior pairs ``(R_prior e_i, e_i)`` with weight ``prior_weight / 3`` each add up to
+        ``prior_weight / 3 R_prior``."""
         n = self._n
-        w = self._w[:n]
-        d_I, d_V = self._x[:n, :3], self._x[:n, 3:]
-        self._H = (d_V * w[:, None]).T @ d_I
+        if self._H_stale:
+            w = self._w[:n]
+            self._H = (self._x[:n, 3:] * w[:, None]).T @ self._x[:n, :3]
+            self._H_stale = False
+        B = self._H + self._B_hinge
         pw = self.config.prior_weight
         if pw > 0:
-            d_V = np.vstack([d_V, self.R_prior.T])  # rows R_prior e_i
-            d_I = np.vstack([d_I, np.eye(3)])
-            w = np.concatenate([w, np.full(3, pw / 3.0)])
+            B = B + (pw / 3.0) * self.R_prior
         g = self.gravity_direction if self.config.gravity_weight > 0 else None
         if g is not None:
-            d_V = np.vstack([d_V, [0.0, 0.0, 1.0]])
-            d_I = np.vstack([d_I, g])
-            w = np.concatenate([w, [self.config.gravity_weight * max(
-                1.0, 50.0 * pw, float(self._w[:n].sum()) + self._hinge_w)]])
+            w_g = self.config.gravity_weight * max(
+                1.0, 50.0 * pw, float(self._w[:n].sum()) + self._hinge_w)
+            B = B + w_g * np.outer(_UP, g)
         self._dirty = False
-        self._R_W = wahba_from_matrix((d_V * w[:, None]).T @ d_I + self._B_hinge)
+        self._R_W = wahba_from_matrix(B)
 
 
 # ----------------------------------------------------------------------------- all sensors
