@@ -419,6 +419,28 @@ def test_tiny_training_lowers_loss_exports_and_resumes(tmp_path, tiny_dataset):
         train_orient(tiny_dataset, out, cfg3)
 
 
+def test_cli_window_length_reaches_the_onnx_file_and_the_online_step(tmp_path, tiny_dataset):
+    """``egovip train orient --window 6``: the network, its ONNX file and the online step all
+    use 6-frame windows; a window under 1 frame is a one-line error."""
+    args = argparse.Namespace(data=[str(tiny_dataset)], out=str(tmp_path / "w6"), epochs=1,
+                              batch_size=32, lr=3e-3, seed=0, max_minutes=None, no_resume=False,
+                              threads=1, d_model=16, layers=1, heads=2, d_ff=32, skip="none",
+                              window=6)
+    assert cli_train_orient(args) == 0
+    net = OrientationNetwork.from_file(tmp_path / "w6" / "orient_net.onnx")
+    assert net.window == 6
+    x = np.random.default_rng(0).normal(size=(9, net.n_features)).astype(np.float32)
+    for t in range(9):
+        net.push(x[t])
+    np.testing.assert_array_equal(net.window_features(), x[3:9])  # the last 6 frames
+    online = net.predict_root(net.window_features()[None])
+    assert online.shape == (1, 36) and np.isfinite(online).all()
+    np.testing.assert_array_equal(online, net.predict_root(x[None, 3:9]))
+    with pytest.raises(InputError, match="--window"):
+        cli_train_orient(argparse.Namespace(**{**vars(args), "window": 0,
+                                               "out": str(tmp_path / "w0")}))
+
+
 # ----------------------------------------------------------------------------- bad input
 
 

@@ -520,6 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     to.add_argument("--layers", type=int, default=2)
     to.add_argument("--heads", type=int, default=4)
     to.add_argument("--d-ff", type=int, default=128)
+    to.add_argument("--window", type=int, default=20,
+                    help="frames per input window (the paper's n = 20)")
     to.add_argument("--skip", choices=["visual", "lower", "none"], default="visual")
     to.add_argument("--unseen-dir-weight", type=float, default=0.0,
                     help="egovip option: weight of eq. 13's direction term for unseen bones "

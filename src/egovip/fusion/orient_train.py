@@ -40,6 +40,7 @@ from egovip.fusion.orient_data import (
     ROT,
     UPPER_BONES,
     VIS_DIR,
+    WINDOW,
     OrientAugmentConfig,
     OrientWindowDataset,
     load_split,
@@ -695,8 +696,11 @@ def load_augment_config(path: str | Path) -> OrientAugmentConfig:
 
 def cli_train_orient(args) -> int:
     """Handler of ``egovip train orient`` (argparse namespace; see docs/orient_net.md)."""
+    window = int(getattr(args, "window", WINDOW))
+    if window < 1:
+        raise InputError("--window", f"must be at least 1 frame, got {window}")
     net = OrientNetConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
-                          d_ff=args.d_ff, skip=args.skip,
+                          d_ff=args.d_ff, skip=args.skip, window=window,
                           body_cues=bool(getattr(args, "body_cues", False)))
     augment = OrientAugmentConfig()
     if getattr(args, "augment", None):
