@@ -186,8 +186,8 @@ def _stance_ankle_heights(body, rest, motion) -> np.ndarray:
 def test_floor_offset_stands_a_planted_foot_like_the_rest_pose(body, seed):
     """A planted foot's ankle is as high as in the body's rest pose (standing flat on the
     floor): the floor offset ignores the toes, which a rigid foot dips under the ball of the
-    foot at push-off. Measured: 0.6 mm off for the built-in walk; a Bandai walk 1-2 mm (its
-    flat foot is 0.6 degrees off egovip's), against 7-8 cm before its toe point was fixed."""
+    foot at push-off. Measured: 0.6 mm off for the built-in walk and 1-2 mm for this Bandai
+    walk; before the Bandai toe point was fixed, 10 Bandai walks stood 7-8 cm higher."""
     from egovip.body import Shape
     from egovip.motion import load_any
     from egovip.paths import shared_data_dir

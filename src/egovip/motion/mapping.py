@@ -105,7 +105,7 @@ class Preset:
 #: whenever a foot stands flat (median and 5th percentile of 6,897 flat-stance frames of 40
 #: walking clips: the foot is rigid then). egovip's flat foot points ``FOOT_REST_PITCH``
 #: (16.5 degrees) down, as anny's does, so mapping the toe to ``Toes_*`` stood every body on
-#: its toes, the ankle 13-15 cm over the floor. The preset's toe is therefore a point fixed
+#: its toes, the ankle 14-16 cm over the floor. The preset's toe is therefore a point fixed
 #: in the ``Foot_*`` frame: the ``Toes_*`` offset turned up by the difference about the
 #: foot's lateral axis (local y), so a flat Bandai foot is a flat egovip foot.
 BANDAI_FOOT_FLAT_PITCH_DEG = 39.6
