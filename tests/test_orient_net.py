@@ -130,6 +130,42 @@ def test_eq8_and_world_acceleration_noise_free(tmp_path):
     assert np.abs(a_low).max() > 1.0  # walking: real accelerations, gravity removed
 
 
+def test_time_warp_resamples_poses_and_scales_accelerations(seq):
+    half = od.time_warp(seq, 0.5)  # twice as slow: frame 2k is source frame k
+    n = (len(half.joints_world) + 1) // 2
+    assert len(half.joints_world) == 2 * seq.n_frames - 1
+    np.testing.assert_allclose(half.joints_world[::2], seq.joints_world[:n], atol=1e-12)
+    np.testing.assert_allclose(half.R_world_upper[::2], seq.R_world_upper[:n], atol=1e-9)
+    np.testing.assert_array_equal(half.visibility[::2], seq.visibility[:n])
+    np.testing.assert_allclose(half.p_world_head[::2], seq.p_world_head[:n], atol=1e-12)
+    R0, a0 = od.lower_bone_inputs(seq.quat_wxyz, seq.acc_sensor, seq.R_W, seq.R_bone_sensor)
+    R1, a1 = od.lower_bone_inputs(half.quat_wxyz, half.acc_sensor, half.R_W, half.R_bone_sensor)
+    np.testing.assert_allclose(R1[::2], R0[:n], atol=1e-9)
+    # Half the speed, a quarter of the gravity-free acceleration; gravity is not scaled.
+    np.testing.assert_allclose(a1[::2], 0.25 * a0[:n], atol=1e-9)
+    assert np.abs(a0).max() > 1.0
+    # Midway frames lie between their neighbours (slerp): half the angle to each.
+    mid = geo.relative_angle(R1[1:-1:2], R0[: n - 1]) - geo.relative_angle(R0[1:n], R0[: n - 1]) / 2
+    assert np.abs(mid).max() < 1e-6
+    # Back to full speed: the original sequence.
+    back = od.time_warp(half, 2.0)
+    np.testing.assert_allclose(back.joints_world, seq.joints_world, atol=1e-12)
+    np.testing.assert_allclose(back.acc_sensor, seq.acc_sensor, atol=1e-9)
+    assert od.time_warp(seq, 1.0) is seq
+    # In training: each pass has its own length and every window indexes that pass.
+    ds = od.OrientWindowDataset([seq, seq], od.OrientAugmentConfig(speed_range=(0.6, 1.4)), seed=2)
+    lengths = set()
+    for epoch in range(3):
+        ds.set_epoch(epoch)
+        assert len(ds) == len(ds.x) and ds._idx.max() == len(ds.x) - 1
+        lengths.add(len(ds))
+        b = ds.get_batch(np.arange(len(ds)))
+        assert b.x.shape == (len(ds), od.WINDOW, od.N_FEATURES) and torch.isfinite(b.x).all()
+    assert len(lengths) == 3  # the speed is drawn per pass
+    with pytest.raises(InputError, match="speed_range"):
+        od.OrientAugmentConfig(speed_range=(1.2, 0.8))
+
+
 def test_targets_round_trip(seq):
     R_root = sk.root_rotation(seq.joints_world) @ geo.rot_z(0.3)
     y = od.orient_targets(seq.R_world_upper, R_root)

@@ -43,6 +43,7 @@ stereo rule), minus random drop-out; optionally delayed by a frame or two.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from collections.abc import Sequence
@@ -448,6 +449,15 @@ class OrientAugmentConfig:
     fused hips' error)."""
     hip_height_noise_m: float = 0.015
     """Body cues only: std of a slowly varying (0.5 s) hip-height error."""
+    speed_range: tuple[float, float] = (1.0, 1.0)
+    """Time warp (egovip addition): per sequence pass the motion is replayed at a speed factor
+    drawn uniformly from this range (``time_warp``: poses resampled, accelerations scaled by
+    the speed squared). (1, 1): off."""
+
+    def __post_init__(self) -> None:
+        lo, hi = self.speed_range
+        if not 0.0 < lo <= hi:
+            raise InputError("speed_range", f"must be 0 < low <= high, got {self.speed_range}")
 
     @classmethod
     def clean(cls) -> OrientAugmentConfig:
@@ -516,6 +526,42 @@ def _drop_bursts(rng: np.random.Generator, T: int, fps: float, rate_hz: float) -
     return out
 
 
+def time_warp(seq: OrientSequence, speed: float) -> OrientSequence:
+    """The sequence replayed ``speed`` times faster (``speed`` < 1: slower), at the same frame
+    rate: frame k shows the motion at source frame ``k * speed``. Joints and the head track are
+    interpolated linearly, rotations by slerp, visibility taken from the nearest frame; the
+    sensors' gravity-free world accelerations (``R^W R^I acc + g``) are interpolated and scaled
+    by ``speed ** 2`` and turned back into specific force in the resampled sensor frames, so
+    gravity stays gravity. ``speed == 1`` returns the sequence unchanged."""
+    if speed == 1.0:
+        return seq
+    if not speed > 0:
+        raise InputError("speed", f"must be positive, got {speed}")
+    T = seq.n_frames
+    t_src = np.arange(T, dtype=float)
+    t_new = np.arange(0.0, T - 1 + 1e-9, speed)
+    if len(t_new) < 2:
+        t_new = np.array([0.0, float(T - 1)])
+    i0 = np.minimum(np.floor(t_new).astype(int), T - 2)
+    w = (t_new - i0)[:, None]
+
+    def lerp(a: np.ndarray) -> np.ndarray:
+        wb = w.reshape(w.shape + (1,) * (a.ndim - 2))
+        return (1.0 - wb) * a[i0] + wb * a[i0 + 1]
+
+    R_ws = seq.R_W[None] @ geo.quat_wxyz_to_matrix(seq.quat_wxyz)          # (T, 4, 3, 3)
+    a_world = np.einsum("tsij,tsj->tsi", R_ws, seq.acc_sensor) + GRAVITY_WORLD
+    R_I = geo.slerp_rotations(t_src, geo.quat_wxyz_to_matrix(seq.quat_wxyz), t_new)
+    R_ws_new = seq.R_W[None] @ R_I
+    acc = np.einsum("tsji,tsj->tsi", R_ws_new, speed ** 2 * lerp(a_world) - GRAVITY_WORLD)
+    near = np.rint(t_new).astype(int)
+    return dataclasses.replace(
+        seq, joints_world=lerp(seq.joints_world),
+        R_world_upper=geo.slerp_rotations(t_src, seq.R_world_upper, t_new),
+        visibility=seq.visibility[near], quat_wxyz=geo.matrix_to_quat_wxyz(R_I), acc_sensor=acc,
+        p_world_head=None if seq.p_world_head is None else lerp(seq.p_world_head))
+
+
 def sequence_features(
     seq: OrientSequence,
     aug: OrientAugmentConfig | None = None,
@@ -528,6 +574,8 @@ def sequence_features(
     with a constant and a slow error (``hip_height_bias_m``, ``hip_height_noise_m``) over it."""
     aug = aug or OrientAugmentConfig.clean()
     rng = rng or np.random.default_rng(0)
+    if aug.speed_range != (1.0, 1.0):
+        seq = time_warp(seq, float(rng.uniform(*aug.speed_range)))
     T, fps = seq.n_frames, seq.fps
 
     # Lower bones: eq. 8 with an estimated offset R^W exp(e) (e in the sensor's global frame).
@@ -650,9 +698,6 @@ class OrientWindowDataset(Dataset):
         if len(fps) > 1:
             raise InputError("OrientWindowDataset", f"sequences have different fps: {sorted(fps)}")
         self.fps = fps.pop()
-        starts = np.cumsum([0] + [s.n_frames for s in self.sequences])
-        self._idx = np.concatenate([window_indices(s.n_frames, self.window) + o
-                                    for s, o in zip(self.sequences, starts[:-1])])
         self._epoch: int | None = None
         self._rng = np.random.default_rng(self.seed)
         self.set_epoch(0)
@@ -666,6 +711,11 @@ class OrientWindowDataset(Dataset):
         parts = [sequence_features(s, self.augment, r, self.body_cues)
                  for s, r in zip(self.sequences, rngs)]
         self._rng = rngs[-1]
+        # Windows index this pass's frames (a time-warped pass has its own lengths).
+        lengths = [len(p.x) for p in parts]
+        starts = np.cumsum([0] + lengths)
+        self._idx = np.concatenate([window_indices(n, self.window) + o
+                                    for n, o in zip(lengths, starts[:-1])])
         self.x = np.concatenate([p.x for p in parts])
         self.y = np.concatenate([p.y for p in parts])
         self.seen = np.concatenate([p.seen for p in parts])

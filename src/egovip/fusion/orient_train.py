@@ -102,8 +102,9 @@ class OrientTrainConfig:
         d = dict(d)
         net = OrientNetConfig(**d.pop("net", {}))
         aug = dict(d.pop("augment", {}))
-        if "dir_noise_deg" in aug:
-            aug["dir_noise_deg"] = tuple(aug["dir_noise_deg"])
+        for k in ("dir_noise_deg", "speed_range"):
+            if k in aug:
+                aug[k] = tuple(aug[k])
         return cls(net=net, augment=OrientAugmentConfig(**aug), **d)
 
 
@@ -359,6 +360,8 @@ def train_orient(
         t0 = time.perf_counter()
         train_ds.set_epoch(epoch)
         order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train_ds))[:n_per_epoch]
+        if len(order) < n_per_epoch:  # a time-warped pass can be shorter than the first one
+            order = np.resize(order, n_per_epoch)
         model.train()
         sums = np.zeros(3)
         bar = tqdm(range(steps_per_epoch), desc=f"orient epoch {epoch + 1}/{cfg.epochs}",
