@@ -162,6 +162,11 @@ def test_time_warp_resamples_poses_and_scales_accelerations(seq):
         b = ds.get_batch(np.arange(len(ds)))
         assert b.x.shape == (len(ds), od.WINDOW, od.N_FEATURES) and torch.isfinite(b.x).all()
     assert len(lengths) == 3  # the speed is drawn per pass
+    # Held-out sequences are scored at their own speed: one window per real frame.
+    from egovip.fusion.orient_train import _eval_augment
+
+    ev = od.OrientWindowDataset([seq], _eval_augment(ds.augment), seed=2, fixed=True)
+    assert len(ev) == seq.n_frames
     with pytest.raises(InputError, match="speed_range"):
         od.OrientAugmentConfig(speed_range=(1.2, 0.8))
 

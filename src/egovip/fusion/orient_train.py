@@ -196,9 +196,10 @@ def _lr_lambda(warmup: int, total: int):
 
 def _eval_augment(aug: OrientAugmentConfig) -> OrientAugmentConfig:
     """Validation keeps the input corruption but not the window-level blinding (a random draw
-    per call would make the numbers move) nor the limb rotations (they make new poses, not
-    sensor errors)."""
-    return dataclasses.replace(aug, window_blind_prob=0.0, limb_rotation_prob=0.0)
+    per call would make the numbers move), the limb rotations (they make new poses, not
+    sensor errors) nor the time warp (held-out motions are scored at their own speed)."""
+    return dataclasses.replace(aug, window_blind_prob=0.0, limb_rotation_prob=0.0,
+                               speed_range=(1.0, 1.0))
 
 
 def _data_dirs(data_dir) -> list[Path]:
