@@ -461,13 +461,16 @@ def test_tiny_training_lowers_loss_exports_and_resumes(tmp_path, tiny_dataset):
 
 
 def test_cli_window_length_reaches_the_onnx_file_and_the_online_step(tmp_path, tiny_dataset):
-    """``egovip train orient --window 6``: the network, its ONNX file and the online step all
-    use 6-frame windows; a window under 1 frame is a one-line error."""
+    """``egovip train orient --window 6 --dir-weight 2.5``: the network, its ONNX file and the
+    online step all use 6-frame windows, the config keeps the weight; a window under 1 frame
+    or a negative weight is a one-line error."""
     args = argparse.Namespace(data=[str(tiny_dataset)], out=str(tmp_path / "w6"), epochs=1,
                               batch_size=32, lr=3e-3, seed=0, max_minutes=None, no_resume=False,
                               threads=1, d_model=16, layers=1, heads=2, d_ff=32, skip="none",
-                              window=6)
+                              window=6, dir_weight=2.5)
     assert cli_train_orient(args) == 0
+    saved = json.loads((tmp_path / "w6" / "config.json").read_text())
+    assert saved["dir_weight"] == 2.5 and saved["net"]["window"] == 6
     net = OrientationNetwork.from_file(tmp_path / "w6" / "orient_net.onnx")
     assert net.window == 6
     x = np.random.default_rng(0).normal(size=(9, net.n_features)).astype(np.float32)
@@ -480,6 +483,9 @@ def test_cli_window_length_reaches_the_onnx_file_and_the_online_step(tmp_path, t
     with pytest.raises(InputError, match="--window"):
         cli_train_orient(argparse.Namespace(**{**vars(args), "window": 0,
                                                "out": str(tmp_path / "w0")}))
+    with pytest.raises(InputError, match="--dir-weight"):
+        cli_train_orient(argparse.Namespace(**{**vars(args), "dir_weight": -1.0,
+                                               "out": str(tmp_path / "dw")}))
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -523,6 +523,8 @@ def build_parser() -> argparse.ArgumentParser:
     to.add_argument("--window", type=int, default=20,
                     help="frames per input window (the paper's n = 20)")
     to.add_argument("--skip", choices=["visual", "lower", "none"], default="visual")
+    to.add_argument("--dir-weight", type=float, default=1.0,
+                    help="weight of eq. 13's direction term (the paper: 1)")
     to.add_argument("--unseen-dir-weight", type=float, default=0.0,
                     help="egovip option: weight of eq. 13's direction term for unseen bones "
                          "(0: the paper, seen bones only)")

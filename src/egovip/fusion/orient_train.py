@@ -713,7 +713,10 @@ def cli_train_orient(args) -> int:
                             seed=args.seed, max_minutes=args.max_minutes,
                             resume=not args.no_resume, threads=args.threads, net=net,
                             augment=augment,
+                            dir_weight=float(getattr(args, "dir_weight", 1.0)),
                             unseen_dir_weight=float(getattr(args, "unseen_dir_weight", 0.0)))
+    if not (np.isfinite(cfg.dir_weight) and cfg.dir_weight >= 0):
+        raise InputError("--dir-weight", f"must be a finite number >= 0, got {cfg.dir_weight}")
     res = train_orient([Path(d) for d in args.data], Path(args.out), cfg)
     m = res.metrics.get("test") or next(iter(res.metrics.values()))
     sys.stdout.write(
