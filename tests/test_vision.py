@@ -642,6 +642,26 @@ def test_wearer_height_is_a_running_quantile():
         WearerHeightConfig(quantile=0.0)
 
 
+def test_running_quantile_equals_numpy_over_a_sliding_window():
+    from collections import deque
+
+    from egovip.vision.depth_scale import RunningQuantile
+
+    rng = np.random.default_rng(4)
+    # Ties (rounded values) and a window that fills and slides.
+    x = np.round(rng.normal(1.6, 0.1, size=400), 2)
+    for q, window in ((0.0, 7), (0.2, 50), (0.5, 1), (0.9, 120), (1.0, 30)):
+        rq, ref = RunningQuantile(q, window), deque(maxlen=window)
+        for v in x:
+            rq.push(v)
+            ref.append(v)
+            assert abs(rq.value() - np.quantile(np.asarray(ref), q)) < 1e-12
+        assert len(rq) == min(window, len(x))
+    assert math.isnan(RunningQuantile(0.5, 3).value())
+    with pytest.raises(InputError, match="running quantile"):
+        RunningQuantile(1.5, 3)
+
+
 def test_depth_scale_fit_recovers_a_known_bias_and_removes_it(peaked_onnx, dataset, tmp_path):
     """Labels whose ranges are the network's divided by exp(a_j + b_j H) for two wearers of
     different headset heights: the fit gives a_j and b_j back, the detector with them in its

@@ -364,9 +364,9 @@ class LegLengthFromFloor:
         self.reset()
 
     def reset(self) -> None:
-        from collections import deque
+        from egovip.vision.depth_scale import RunningQuantile
 
-        self._s: deque = deque(maxlen=self.config.window)
+        self._s = RunningQuantile(self.config.quantile, self.config.window)
         self.scale = 1.0
 
     def step(self, joints: np.ndarray, valid: np.ndarray, bone_rot: np.ndarray,
@@ -386,10 +386,10 @@ class LegLengthFromFloor:
             if best is None or ankle_z < best[0]:
                 best = (ankle_z, (joints[hip, 2] - cfg.floor_z - cfg.ankle_height_m) / drop)
         if best is not None and np.isfinite(best[1]):
-            self._s.append(best[1])
+            self._s.push(best[1])
         if len(self._s) >= cfg.min_frames:
             lo, hi = cfg.scale_range
-            self.scale = float(np.clip(np.quantile(np.asarray(self._s), cfg.quantile), lo, hi))
+            self.scale = float(np.clip(self._s.value(), lo, hi))
         out = np.array(lengths, dtype=float)
         for _, b_th, b_ll, _, _ in _LEGS:
             out[[b_th, b_ll]] *= self.scale

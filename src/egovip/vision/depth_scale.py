@@ -24,8 +24,10 @@ training split (:func:`fit_depth_scale`; ``egovip train depth-scale``; joints wi
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +61,46 @@ class WearerHeightConfig:
             raise InputError("wearer height config", "window and min_frames must be positive")
 
 
+class RunningQuantile:
+    """The ``q`` quantile of the last ``window`` values pushed, as ``np.quantile``'s default
+    (linear) method gives it, kept in a sorted list: ``push`` is a bisection and a list insert
+    (and one removal once the window is full), ``value`` two lookups, instead of a partition of
+    the whole window every frame (tested equal to ``np.quantile``)."""
+
+    def __init__(self, q: float, window: int):
+        if not 0.0 <= q <= 1.0 or window < 1:
+            raise InputError("running quantile", f"needs 0 <= q <= 1 and window >= 1, got "
+                             f"q={q}, window={window}")
+        self.q, self.window = float(q), int(window)
+        self.reset()
+
+    def reset(self) -> None:
+        self._fifo: deque = deque()
+        self._sorted: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self._fifo)
+
+    def push(self, x: float) -> None:
+        x = float(x)
+        self._fifo.append(x)
+        bisect.insort(self._sorted, x)
+        if len(self._fifo) > self.window:
+            old = self._fifo.popleft()
+            del self._sorted[bisect.bisect_left(self._sorted, old)]
+
+    def value(self) -> float:
+        """The quantile (NaN while empty)."""
+        n = len(self._sorted)
+        if n == 0:
+            return math.nan
+        pos = self.q * (n - 1)
+        lo = min(int(math.floor(pos)), n - 1)
+        hi = min(lo + 1, n - 1)
+        a, b, t = self._sorted[lo], self._sorted[hi], pos - lo
+        return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t  # numpy's _lerp
+
+
 class WearerHeight:
     """Online stature cue: ``step(head_height_m)`` adds one frame's headset height over the
     floor and returns the running quantile (None before ``min_frames`` frames)."""
@@ -68,7 +110,7 @@ class WearerHeight:
         self.reset()
 
     def reset(self) -> None:
-        self._heights: deque = deque(maxlen=self.config.window)
+        self._heights = RunningQuantile(self.config.quantile, self.config.window)
 
     def __len__(self) -> int:
         return len(self._heights)
@@ -77,12 +119,12 @@ class WearerHeight:
     def value(self) -> float | None:
         if len(self._heights) < self.config.min_frames:
             return None
-        return float(np.quantile(np.asarray(self._heights), self.config.quantile))
+        return self._heights.value()
 
     def step(self, head_height_m: float) -> float | None:
         h = float(head_height_m)
         if np.isfinite(h):
-            self._heights.append(h)
+            self._heights.push(h)
         return self.value
 
     def series(self, head_heights_m: np.ndarray) -> list[float | None]:
