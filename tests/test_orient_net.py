@@ -528,6 +528,7 @@ def test_augment_file(tmp_path, seq_arrays):
                       ('{"offset_error_deg": "big"}', "offset_error_deg"),
                       ('{"dir_noise_deg": [1]}', "dir_noise_deg"),
                       ('{"max_visual_lag": 1.5}', "max_visual_lag"),
+                      ('{"speed_range": [1.2, 0.8]}', "bad.json.*speed_range"),
                       ("[1, 2]", "JSON object"), ("{", "invalid JSON")):
         (tmp_path / "bad.json").write_text(text)
         with pytest.raises(InputError, match=msg):

@@ -658,6 +658,8 @@ def test_running_quantile_equals_numpy_over_a_sliding_window():
             assert abs(rq.value() - np.quantile(np.asarray(ref), q)) < 1e-12
         assert len(rq) == min(window, len(x))
     assert math.isnan(RunningQuantile(0.5, 3).value())
+    with pytest.raises(InputError, match="finite"):
+        RunningQuantile(0.5, 3).push(float("nan"))
     with pytest.raises(InputError, match="running quantile"):
         RunningQuantile(1.5, 3)
 

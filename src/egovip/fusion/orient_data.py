@@ -549,9 +549,9 @@ def time_warp(seq: OrientSequence, speed: float) -> OrientSequence:
         wb = w.reshape(w.shape + (1,) * (a.ndim - 2))
         return (1.0 - wb) * a[i0] + wb * a[i0 + 1]
 
-    R_ws = seq.R_W[None] @ geo.quat_wxyz_to_matrix(seq.quat_wxyz)          # (T, 4, 3, 3)
-    a_world = np.einsum("tsij,tsj->tsi", R_ws, seq.acc_sensor) + GRAVITY_WORLD
-    R_I = geo.slerp_rotations(t_src, geo.quat_wxyz_to_matrix(seq.quat_wxyz), t_new)
+    R_I_src = geo.quat_wxyz_to_matrix(seq.quat_wxyz)                        # (T, 4, 3, 3)
+    a_world = np.einsum("tsij,tsj->tsi", seq.R_W[None] @ R_I_src, seq.acc_sensor) + GRAVITY_WORLD
+    R_I = geo.slerp_rotations(t_src, R_I_src, t_new)
     R_ws_new = seq.R_W[None] @ R_I
     acc = np.einsum("tsji,tsj->tsi", R_ws_new, speed ** 2 * lerp(a_world) - GRAVITY_WORLD)
     near = np.rint(t_new).astype(int)

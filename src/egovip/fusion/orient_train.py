@@ -695,7 +695,10 @@ def load_augment_config(path: str | Path) -> OrientAugmentConfig:
         if not ok or (isinstance(v, float) and not np.isfinite(v)):
             raise InputError(str(path), f"field {k!r} must be like {default!r}, got {d[k]!r}")
         out[k] = v
-    return OrientAugmentConfig(**out)
+    try:
+        return OrientAugmentConfig(**out)
+    except InputError as e:  # a value out of range (speed_range): name the file
+        raise InputError(str(path), str(e)) from None
 
 
 def cli_train_orient(args) -> int:

@@ -83,6 +83,8 @@ class RunningQuantile:
 
     def push(self, x: float) -> None:
         x = float(x)
+        if not math.isfinite(x):  # a NaN would break the sorted order
+            raise InputError("running quantile", f"values must be finite, got {x}")
         self._fifo.append(x)
         bisect.insort(self._sorted, x)
         if len(self._fifo) > self.window:
