@@ -562,7 +562,8 @@ def test_model_card_command_parses_back_to_the_run_config():
 
     cfg = TrainConfig(data="build/ds", out="build/run", epochs=3, max_steps=7000,
                       max_minutes=88.0, threads=2, lr=1e-3, leg_oversample=3.0,
-                      precision="bf16", seed=5)
+                      precision="bf16", seed=5, init_from="weights/detector_fast.onnx",
+                      warmup_steps=200, val_every=925)
     card = {"name": "m", "variant": "ours", "detector": DetectorConfig().to_dict(),
             "input": {"normalisation": "x"}, "outputs": ["px"], "conf_threshold": 0.05,
             "onnx_max_abs_diff": 0.0, "data_license": "-",
@@ -571,8 +572,10 @@ def test_model_card_command_parses_back_to_the_run_config():
     line = next(x for x in md.splitlines() if x.startswith("egovip train detector"))
     args = build_parser().parse_args(shlex.split(line)[1:])
     for key in ("data", "out", "preset", "variant", "epochs", "max_steps", "max_minutes",
-                "batch", "lr", "leg_oversample", "precision", "threads", "workers", "seed"):
+                "batch", "lr", "leg_oversample", "precision", "threads", "workers", "seed",
+                "warmup_steps", "val_every"):
         assert getattr(args, key) == getattr(cfg, key), key
+    assert args.init == cfg.init_from
 
 
 def test_split_scores_against_the_detectors_own_outputs(peaked_onnx, dataset, tmp_path, capsys):
@@ -733,3 +736,61 @@ def test_depth_scale_fit_recovers_a_known_bias_and_removes_it(peaked_onnx, datas
     np.savez(root / "sequences" / "train" / "tall.npz", head_vslam=np.eye(4)[None])
     with pytest.raises(InputError, match="stale or mismatched"):  # a sequence too short
         fit_depth_scale(root, det, "train", image_step=1, min_samples=4, progress=False)
+
+
+# -- warm start from an ONNX export -----------------------------------------------------------
+def _eval_loss(net: StackedHourglass3D, data: Path) -> float:
+    ds = DetectorDataset(data, "train", 64)
+    b = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
+    net.eval()
+    with torch.no_grad():
+        return detector_loss(net(b["image"]), b["p"], b["inv_depth"], b["code"],
+                             LossConfig()).as_dict()["loss"]
+
+
+def test_warm_start_rebuilds_the_exported_network(trained):
+    """The folded ONNX weights, unfolded into the PyTorch network, give the checkpoint's
+    outputs (the oracle: the trained network the export came from)."""
+    from egovip.vision.warm_start import model_from_onnx
+
+    ref = model_from_checkpoint(load_checkpoint(trained.result.last_checkpoint))
+    assert any(float(m.running_var.sub(1).abs().max()) > 1e-3 for m in ref.modules()
+               if isinstance(m, torch.nn.BatchNorm2d))  # real statistics to fold
+    net, card = model_from_onnx(trained.onnx.onnx)
+    assert card["detector"]["features"] == 16
+    x = torch.randn(2, 3, 64, 64, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        a, b = ref(x)[-1], net.eval()(x)[-1]
+    assert torch.allclose(a.heatmaps, b.heatmaps, atol=1e-4)
+    assert torch.allclose(a.inv_depth, b.inv_depth, atol=1e-5)
+
+
+def test_fine_tuning_from_onnx_freezes_batch_norms_and_lowers_the_loss(trained, dataset, tmp_path):
+    from egovip.vision.warm_start import model_from_onnx
+
+    start, _ = model_from_onnx(trained.onnx.onnx)
+    before = _eval_loss(start, dataset)
+    cfg = tiny_config(dataset, tmp_path / "ft", init_from=str(trained.onnx.onnx), epochs=10,
+                      max_steps=20, lr=2e-3, augment=None)
+    assert cfg.freeze_bn
+    r = train_detector(cfg)
+    ckpt = load_checkpoint(r.last_checkpoint)
+    eps = 1e-5
+    for k, v in ckpt["model"].items():  # the folded statistics never move
+        if k.endswith("running_mean"):
+            assert float(v.abs().max()) == 0.0, k
+        elif k.endswith("running_var"):
+            assert torch.allclose(v, torch.full_like(v, 1 - eps)), k
+    assert _eval_loss(model_from_checkpoint(ckpt), dataset) < 0.98 * before  # 0.963 measured
+    run_cfg = json.loads((tmp_path / "ft" / "config.json").read_text())["train"]
+    assert run_cfg["init_from"] == str(trained.onnx.onnx) and run_cfg["freeze_bn"]
+
+
+def test_warm_start_refuses_a_mismatched_or_incomplete_model(trained, dataset, tmp_path):
+    with pytest.raises(InputError, match="differs from this run"):
+        train_detector(tiny_config(dataset, tmp_path / "a", init_from=str(trained.onnx.onnx),
+                                   network_overrides=dict(TINY, features=32), max_steps=1))
+    lone = tmp_path / "lone.onnx"
+    lone.write_bytes(trained.onnx.onnx.read_bytes())
+    with pytest.raises(InputError, match="model card not found"):
+        train_detector(tiny_config(dataset, tmp_path / "b", init_from=str(lone), max_steps=1))

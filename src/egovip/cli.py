@@ -128,7 +128,8 @@ def _cmd_train_detector(args: argparse.Namespace) -> int:
         leg_oversample=args.leg_oversample, precision=args.precision,
         threads=args.threads, workers=args.workers, device=args.device,
         checkpoint_every=args.checkpoint_every, val_every=args.val_every,
-        val_split=args.val_split, resume=args.resume,
+        val_split=args.val_split, resume=args.resume, init_from=args.init,
+        warmup_steps=args.warmup_steps,
     )
     r = train_detector(cfg)
     best = "n/a" if r.best_val_loss is None else f"{r.best_val_loss:.4f}"
@@ -606,6 +607,11 @@ def build_parser() -> argparse.ArgumentParser:
     td.add_argument("--val-every", type=int, default=0, metavar="STEPS", help="0: each epoch end")
     td.add_argument("--val-split", default="val")
     td.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    td.add_argument("--init", default=None, metavar="MODEL.onnx|CHECKPOINT.pt",
+                    help="fine-tune: start from these weights (an egovip detector export, e.g. "
+                    "the shipped detector_fast.onnx, whose batch norms then stay frozen; or a "
+                    "checkpoint)")
+    td.add_argument("--warmup-steps", type=int, default=100, metavar="STEPS")
     td.set_defaults(func=_cmd_train_detector)
 
     xp = sub.add_parser("export", help="a result as BVH or glTF (RESULT.npz), or a detector "

@@ -263,6 +263,10 @@ def model_card_markdown(card: dict) -> str:
                      if cfg.get("leg_oversample", 1.0) != 1.0 else "")
                   + (f"--precision {cfg['precision']} "
                      if cfg.get("precision", "fp32") != "fp32" else "")
+                  + (f"--init {cfg['init_from']} " if cfg.get("init_from") else "")
+                  + (f"--warmup-steps {cfg['warmup_steps']} "
+                     if cfg.get("warmup_steps", 100) != 100 else "")
+                  + (f"--val-every {cfg['val_every']} " if cfg.get("val_every") else "")
                   + f"--threads {cfg.get('threads')} "
                   f"--workers {cfg.get('workers')} --seed {cfg.get('seed')} --out {cfg.get('out')}",
                   "```", "",

@@ -42,6 +42,7 @@ from egovip.vision.data import (
 from egovip.vision.dsnt import CONF_THRESHOLD, decode, normalised_to_pixels
 from egovip.vision.losses import VARIANTS, LossConfig, detector_loss
 from egovip.vision.network import DetectorConfig, StackedHourglass3D, StageOutput, count_parameters, preset
+from egovip.vision.warm_start import freeze_batch_norms
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +98,14 @@ class TrainConfig:
     val_split: str = "val"
     val_max_samples: int | None = 512
     resume: bool = False
+    init_from: str | None = None
+    """Start from these weights instead of a random initialisation (ignored on resume): an
+    egovip detector ONNX export with its model card (:mod:`egovip.vision.warm_start`; its
+    batch norms are folded, so ``freeze_bn`` is switched on) or a checkpoint ``.pt`` of this
+    module (weights only; a fresh optimizer and schedule). The network config must match."""
+    freeze_bn: bool = False
+    """Keep every batch norm in eval mode while training (fixed statistics). Implied by an
+    ONNX ``init_from``."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig | None = None
     """Loss weights (default: LossConfig(variant=variant))."""
@@ -113,6 +122,8 @@ class TrainConfig:
         for key in ("epochs", "batch"):
             if getattr(self, key) < 1:
                 raise InputError(f"--{key}", f"must be at least 1, got {getattr(self, key)}")
+        if self.init_from is not None and str(self.init_from).endswith(".onnx"):
+            self.freeze_bn = True
         if self.loss is None:
             self.loss = LossConfig(variant=self.variant)
         elif self.loss.variant != self.variant:
@@ -282,6 +293,25 @@ def validate(model: torch.nn.Module, loader, cfg: TrainConfig, net_cfg: Detector
 
 
 # -- the run ----------------------------------------------------------------------------------
+def _warm_start(model: StackedHourglass3D, cfg: TrainConfig, net_cfg: DetectorConfig) -> None:
+    """Load ``cfg.init_from`` (ONNX export or checkpoint) into ``model``."""
+    src = Path(cfg.init_from)
+    if src.suffix == ".onnx":
+        from egovip.vision.warm_start import model_from_onnx
+
+        init, card = model_from_onnx(src)
+        found = card["detector"]
+    else:
+        ckpt = load_checkpoint(src)
+        found = ckpt["detector"]
+        init = None
+    if found != net_cfg.to_dict():
+        raise InputError(src, f"its network {found} differs from this run's {net_cfg.to_dict()} "
+                         "(choose the matching --preset)")
+    model.load_state_dict(init.state_dict() if init is not None else ckpt["model"])
+    log.info("initialised from %s", src)
+
+
 def train_detector(cfg: TrainConfig) -> TrainResult:
     """Train (or resume) one detector run; see the module docstring."""
     from tqdm import tqdm
@@ -317,9 +347,15 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
             shuffle=False, num_workers=0)
 
     torch.manual_seed(cfg.seed)
-    model = StackedHourglass3D(net_cfg).to(device)
+    model = StackedHourglass3D(net_cfg)
+    if cfg.init_from is not None and not cfg.resume:
+        _warm_start(model, cfg, net_cfg)
     memory_format = torch.channels_last if cfg.precision == "bf16" else torch.contiguous_format
-    model = model.to(memory_format=memory_format)
+    if cfg.precision == "bf16" and device.type == "cpu" and not (
+            torch.backends.cpu.get_cpu_capability().startswith("AVX512")):
+        log.warning("--precision bf16 on a CPU without AVX-512 (%s): bfloat16 is emulated and "
+                    "a step can be ~10x slower than fp32", torch.backends.cpu.get_cpu_capability())
+    model = model.to(device).to(memory_format=memory_format)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     weights = (leg_oversampling_weights(train_set.labels["code"], cfg.leg_oversample)
                if cfg.leg_oversample != 1.0 else None)
@@ -386,12 +422,18 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
         if best_val is None or score < best_val:
             best_val = score
             save_checkpoint(best_path, state())
+        set_train_mode()
+
+    def set_train_mode() -> None:
+        model.train()
+        if cfg.freeze_bn:
+            freeze_batch_norms(model)
 
     bar = tqdm(total=total_steps, initial=min(step, total_steps), desc="train detector",
                unit="step", disable=not dist_info.main)
     stop = False
     running: list[float] = []
-    model.train()
+    set_train_mode()
     while epoch < cfg.epochs and not stop:
         sampler.set_epoch(epoch, batch_in_epoch)
         train_set.set_epoch(epoch)
