@@ -25,6 +25,9 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``oracle-spine``: the hips pulled to the true spine length instead of the stature cue's.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
+``--gt-joints arms`` (or ``torso``, ``legs``, ``hips``, ``elbows``, ``wrists``, ``knees``,
+``ankles``, joint names, comma separated) replaces only those joints' network detections by
+the ground-truth detector's: which joints' detection errors cost the most.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from egovip import capture as capture_io
+from egovip import skeleton as sk
 from egovip.evaluate import frame_errors, summarize
 from egovip.fusion.imu_calib import ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
@@ -92,7 +96,35 @@ class _TrueUpperBones:
         return out
 
 
-def run_variant(folder: Path, variant: str, method: str, detections: str) -> dict:
+JOINT_GROUPS = {"torso": sk.TORSO_JOINTS, "arms": sk.ARM_JOINTS, "legs": sk.LEG_JOINTS,
+                "hips": ("l_hip", "r_hip"), "elbows": ("l_elbow", "r_elbow"),
+                "wrists": ("l_wrist", "r_wrist"), "knees": ("l_knee", "r_knee"),
+                "ankles": ("l_ankle", "r_ankle")}
+
+
+def joint_indices(spec: str) -> list[int]:
+    """Joint indices of a comma-separated list of groups and joint names."""
+    out: list[int] = []
+    for name in filter(None, spec.split(",")):
+        names = JOINT_GROUPS.get(name, (name,))
+        for n in names:
+            if n not in sk.JOINTS:
+                raise SystemExit(f"unknown joint or group {n!r}; groups: {sorted(JOINT_GROUPS)}")
+            out.append(sk.J[n])
+    return out
+
+
+def with_true_joints(det, truth, joints: list[int]):
+    """``det`` with the detections of ``joints`` taken from ``truth`` (both views)."""
+    for a in ("px", "depth", "conf", "visible", "p_head"):
+        getattr(det, a)[:, :, joints] = getattr(truth, a)[:, :, joints]
+    if det.depth_factor is not None:
+        det.depth_factor[:, :, joints] = 1.0
+    return det
+
+
+def run_variant(folder: Path, variant: str, method: str, detections: str,
+                gt_joints: str = "") -> dict:
     parts = set(variant.split("+"))
     unknown = parts - KNOWN
     if unknown:
@@ -118,6 +150,10 @@ def run_variant(folder: Path, variant: str, method: str, detections: str) -> dic
             det = load_detections(folder / "results" / clip.name / f"{detections}.npz")
             if "no-depth-scale" in parts:
                 det = without_depth_scale(det, cap.rig)
+            if gt_joints:
+                noise = GroundTruthNoise(px_sigma=2.0, depth_sigma_m=0.02, seed=1)
+                truth = detect_capture(cap, GroundTruthDetector(noise), progress=False)
+                det = with_true_joints(det, truth, joint_indices(gt_joints))
         rec = Reconstructor(cap.rig, cfg, fps=cap.fps)
         if "oracle-rw" in parts:
             rec.calib.__class__ = _TrueOffsets
@@ -139,13 +175,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", choices=["ours", "ours8"], default="ours")
     ap.add_argument("--detections", default="det_fast",
                     help="'gt', or the name of the cached detections in results/<clip>/")
+    ap.add_argument("--gt-joints", default="", metavar="GROUPS",
+                    help="replace these joints' network detections by ground-truth ones "
+                    "(torso, arms, legs, hips, elbows, wrists, knees, ankles or joint names)")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
     out = {}
     sys.stdout.write("| variant | position cm (tot / vis / occ / out) | orientation deg |\n"
                      "|---|---|---|\n")
     for v in args.variants.split(","):
-        r = run_variant(args.compare_dir, v, args.method, args.detections)
+        r = run_variant(args.compare_dir, v, args.method, args.detections, args.gt_joints)
         out[v] = r
         p, o = r["position_cm"], r["orientation_deg"]
         sys.stdout.write(f"| {v} | {' / '.join(f'{p[c]:.2f}' for c in p)} | "
