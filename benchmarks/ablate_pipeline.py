@@ -180,6 +180,9 @@ def main(argv: list[str] | None = None) -> int:
                     "(torso, arms, legs, hips, elbows, wrists, knees, ankles or joint names)")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
+    if args.gt_joints and args.detections == "gt":
+        raise SystemExit("--gt-joints replaces some joints of the network's detections; "
+                         "with --detections gt every joint is already from the ground truth")
     out = {}
     sys.stdout.write("| variant | position cm (tot / vis / occ / out) | orientation deg |\n"
                      "|---|---|---|\n")

@@ -784,6 +784,16 @@ def test_fine_tuning_from_onnx_freezes_batch_norms_and_lowers_the_loss(trained, 
     assert _eval_loss(model_from_checkpoint(ckpt), dataset) < 0.98 * before  # 0.963 measured
     run_cfg = json.loads((tmp_path / "ft" / "config.json").read_text())["train"]
     assert run_cfg["init_from"] == str(trained.onnx.onnx) and run_cfg["freeze_bn"]
+    # Resumed without --init, or used as a checkpoint --init: the batch norms stay frozen.
+    for name, kw in (("ft", dict(resume=True, max_steps=22)),
+                     ("ft2", dict(init_from=str(r.last_checkpoint), max_steps=2))):
+        r2 = train_detector(tiny_config(dataset, tmp_path / name, epochs=12, augment=None,
+                                        lr=2e-3, **kw))
+        stats = load_checkpoint(r2.last_checkpoint)["model"]
+        assert all(float(v.abs().max()) == 0.0 for k, v in stats.items()
+                   if k.endswith("running_mean")), name
+    with pytest.raises(InputError, match="--warmup-steps"):
+        tiny_config(dataset, tmp_path / "w", warmup_steps=-1)
 
 
 def test_warm_start_refuses_a_mismatched_or_incomplete_model(trained, dataset, tmp_path):

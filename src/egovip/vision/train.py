@@ -122,6 +122,8 @@ class TrainConfig:
         for key in ("epochs", "batch"):
             if getattr(self, key) < 1:
                 raise InputError(f"--{key}", f"must be at least 1, got {getattr(self, key)}")
+        if self.warmup_steps < 0:
+            raise InputError("--warmup-steps", f"must be >= 0, got {self.warmup_steps}")
         if self.init_from is not None and str(self.init_from).endswith(".onnx"):
             self.freeze_bn = True
         if self.loss is None:
@@ -305,6 +307,8 @@ def _warm_start(model: StackedHourglass3D, cfg: TrainConfig, net_cfg: DetectorCo
         ckpt = load_checkpoint(src)
         found = ckpt["detector"]
         init = None
+        if ckpt.get("train", {}).get("freeze_bn"):  # its batch norms hold folded weights
+            cfg.freeze_bn = True
     if found != net_cfg.to_dict():
         raise InputError(src, f"its network {found} differs from this run's {net_cfg.to_dict()} "
                          "(choose the matching --preset)")
@@ -375,6 +379,9 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
             raise InputError(last_path, "the checkpoint's network config differs from this run's")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("train", {}).get("freeze_bn") and not cfg.freeze_bn:
+            log.info("%s was trained with frozen batch norms: they stay frozen", last_path)
+            cfg.freeze_bn = True
         step, epoch, batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
         best_val, last_val = ckpt.get("best_val_loss"), ckpt.get("val")
         elapsed_before = float(ckpt.get("elapsed_s", 0.0))
@@ -419,7 +426,7 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
             last_val, score = {"train_loss": train_loss}, train_loss
         write_log(dict(kind="val", step=step, epoch=epoch, **last_val))
         log.info("step %d val %s", step, json.dumps({k: round(v, 4) for k, v in last_val.items()}))
-        if best_val is None or score < best_val:
+        if np.isfinite(score) and (best_val is None or score < best_val):
             best_val = score
             save_checkpoint(best_path, state())
         set_train_mode()
@@ -433,6 +440,12 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
                unit="step", disable=not dist_info.main)
     stop = False
     running: list[float] = []
+
+    def recent_loss() -> float:
+        """The mean training loss over the last epoch's steps of this process (NaN if it ran
+        none, e.g. resumed at the end of an epoch)."""
+        return float(np.mean(running[-per_epoch:])) if running else float("nan")
+
     set_train_mode()
     while epoch < cfg.epochs and not stop:
         sampler.set_epoch(epoch, batch_in_epoch)
@@ -463,7 +476,7 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
                                time_s=round(elapsed_before + time.monotonic() - t_start, 2)))
                 bar.set_postfix(loss=f"{np.mean(running[-cfg.log_every:]):.4f}")
             if cfg.val_every and step % cfg.val_every == 0:
-                run_validation(float(np.mean(running[-per_epoch:])))
+                run_validation(recent_loss())
             if dist_info.main and step % cfg.checkpoint_every == 0:
                 save_checkpoint(last_path, state())
             minutes = (elapsed_before + time.monotonic() - t_start) / 60
@@ -475,12 +488,12 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
         if not stop:  # the epoch is complete
             epoch, batch_in_epoch = epoch + 1, 0
             if not cfg.val_every or epoch == cfg.epochs:
-                run_validation(float(np.mean(running[-per_epoch:])))
+                run_validation(recent_loss())
             if dist_info.main:
                 save_checkpoint(last_path, state())
     bar.close()
     if stop and running and not (cfg.val_every and step % cfg.val_every == 0):
-        run_validation(float(np.mean(running[-per_epoch:])))  # the state we stop in
+        run_validation(recent_loss())  # the state we stop in
     if dist_info.main:
         save_checkpoint(last_path, state())
     if log_file is not None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +36,7 @@ def _conv_bn_pairs(model: nn.Module) -> dict[nn.Conv2d, nn.BatchNorm2d]:
     pairs = {}
     for mod in model.modules():
         if isinstance(mod, nn.Sequential):
-            kids = list(mod)
-            for a, b in zip(kids, kids[1:]):
+            for a, b in pairwise(mod):
                 if isinstance(a, nn.Conv2d) and isinstance(b, nn.BatchNorm2d):
                     pairs[a] = b
     return pairs
@@ -80,7 +80,7 @@ def model_from_onnx(path: str | Path, tolerance: float = 1e-4) -> tuple[StackedH
         raise InputError(card_file, f"not a detector model card ({type(e).__name__}: {e})") from None
     try:
         graph = onnx.load(str(path)).graph
-    except Exception as e:  # noqa: BLE001 - any parse failure is a bad file
+    except Exception as e:  # any parse failure is a bad file
         raise InputError(path, f"not a readable ONNX file ({type(e).__name__})") from None
     inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
     nodes = [n for n in graph.node if n.op_type == "Conv"]
@@ -104,7 +104,8 @@ def model_from_onnx(path: str | Path, tolerance: float = 1e-4) -> tuple[StackedH
             bn = bn_of.get(conv)
             if bn is None:
                 if conv.bias is None:
-                    raise InputError(path, f"convolution {k} has a bias the network lacks")
+                    raise InputError(path, f"convolution {k} has a bias, but the card's network has "
+                                     "neither a bias nor a batch norm there")
                 conv.bias.copy_(torch.from_numpy(np.array(b)))
             else:
                 bn.running_mean.zero_()
