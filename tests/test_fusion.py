@@ -219,6 +219,36 @@ def test_multiview_beats_direct_triangulation_on_noisy_detections(arms):
     assert mv.mean() < 0.03
 
 
+def test_joint_schedule_reaches_the_levels_fixed_point(arms):
+    """The Jacobi sweep (every joint at once, parents at their current iterate) and the
+    parents-first levels minimise the same energy: run to convergence they agree (but where
+    an outlier gives the robust cost two minima, and the paths end in different ones); at
+    the default 3 iterations their errors are the same."""
+    dets = simulated_detections(arms, RIG, 1, px_noise=2.0, depth_noise=0.03,
+                                miss_rate=0.05, outlier_rate=0.03)
+    out = {}
+    for sched in ("levels", "joint"):
+        for it in (3, 40):
+            out[sched, it] = run_fusion(arms, dets, MultiViewConfig(schedule=sched,
+                                                                    iterations=it))[:2]
+    (Ja, va), (Jb, vb) = out["levels", 40], out["joint", 40]
+    assert np.array_equal(va, vb)
+    gap = np.linalg.norm(Ja - Jb, axis=-1)[va]
+    log.info("levels vs joint, 40 iterations: %.3f %% of joint-frames differ by > 1e-6 m "
+             "(max %.3f m)", 100 * np.mean(gap > 1e-6), gap.max())
+    assert np.mean(gap > 1e-6) < 0.002
+    (Ja, va), (Jb, vb) = out["levels", 3], out["joint", 3]
+    assert np.array_equal(va, vb)
+    gap = np.linalg.norm(Ja - Jb, axis=-1)[va]
+    err_a = np.linalg.norm(Ja - arms["joints"], axis=-1)[va]
+    err_b = np.linalg.norm(Jb - arms["joints"], axis=-1)[va]
+    log.info("3 iterations: gap p99 %.2f mm; error levels %.2f mm, joint %.2f mm",
+             np.percentile(gap, 99) * 1e3, err_a.mean() * 1e3, err_b.mean() * 1e3)
+    assert np.percentile(gap, 99) < 0.003 and abs(err_a.mean() - err_b.mean()) < 1e-4
+    with pytest.raises(InputError, match="schedule"):
+        MultiViewConfig(schedule="gauss-seidel")
+
+
 def test_temporal_filter_rejects_a_bone_that_turns_too_fast(arms):
     still = {k: (np.repeat(v[:1], 12, axis=0) if k != "bone_lengths" else v)
              for k, v in arms.items()}

@@ -68,3 +68,34 @@ def test_project_to_so3():
     P = g.project_to_so3(noisy)
     assert np.allclose(np.linalg.det(P), 1.0)
     assert np.degrees(g.relative_angle(P, R)).max() < 2.0
+
+
+def test_matrix_to_rotvec_matches_scipy_near_zero_and_near_pi():
+    rng = np.random.default_rng(5)
+    axis = g.normalize(rng.normal(size=(3000, 3)))
+    angle = np.concatenate([rng.uniform(0, np.pi, 1000), np.pi - 10 ** rng.uniform(-9, -1, 1000),
+                            10 ** rng.uniform(-12, -1, 1000), [0.0, np.pi]])
+    rv = np.vstack([axis, axis[:2]]) * angle[:, None]
+    R = Rotation.from_rotvec(rv).as_matrix()
+    out = g.matrix_to_rotvec(R.reshape(1501, 2, 3, 3)).reshape(-1, 3)  # batch dims kept
+    # The same rotation everywhere (at pi the axis sign is free), the same vector elsewhere.
+    assert np.abs(Rotation.from_rotvec(out).as_matrix() - R).max() < 1e-12
+    away = angle < np.pi - 0.2
+    assert np.abs(out[away] - Rotation.from_matrix(R[away]).as_rotvec()).max() < 1e-12
+
+
+def test_fast_cross_equals_numpy_cross_with_broadcasting():
+    rng = np.random.default_rng(6)
+    a, b = rng.normal(size=(4, 5, 3)), rng.normal(size=(5, 3))
+    assert np.abs(g.cross(a, b) - np.cross(a, b)).max() < 1e-15
+    assert np.abs(g.cross(b[0], a) - np.cross(b[0], a)).max() < 1e-15
+
+
+def test_batched_wahba_equals_one_at_a_time_and_fixes_reflections():
+    rng = np.random.default_rng(7)
+    B = rng.normal(size=(6, 3, 3))
+    B[0] = -np.eye(3)  # the unconstrained optimum is a reflection
+    R = g.wahba_from_matrix(B)
+    for k in range(6):
+        assert np.abs(R[k] - g.wahba_from_matrix(B[k])).max() < 1e-12
+    assert np.allclose(np.linalg.det(R), 1.0) and np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3))

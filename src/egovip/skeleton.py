@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from egovip.geometry import normalize
+from egovip.geometry import cross, normalize
 
 #: The 13 joints every result carries, in this order (DESIGN.md).
 JOINTS: tuple[str, ...] = (
@@ -206,7 +206,7 @@ def frame_from_direction(direction: np.ndarray, twist_ref: np.ndarray) -> np.nda
         z = np.where(bad[..., None], zf, z)
         n = np.linalg.norm(z, axis=-1, keepdims=True)
     z = z / n
-    x = np.cross(y, z)
+    x = cross(y, z)
     return np.stack([x, y, z], axis=-1)
 
 
@@ -218,7 +218,7 @@ def root_rotation(joints: np.ndarray) -> np.ndarray:
     up = neck - 0.5 * (lh + rh)
     z = up - np.sum(up * x, axis=-1, keepdims=True) * x
     z = normalize(z)
-    y = np.cross(z, x)
+    y = cross(z, x)
     return np.stack([x, y, z], axis=-1)
 
 

@@ -168,6 +168,7 @@ class ImuOffsetCalibrator:
         self._hinge_w = 0.0
         self._dirty = False
         self._H_stale = False  # _H is the clusters' Wahba matrix (none yet: zero)
+        self._spread: float | None = None
 
     # -- state ----------------------------------------------------------------------------
     _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge")
@@ -238,8 +239,22 @@ class ImuOffsetCalibrator:
         """How well the samples constrain R^W: the second over the first singular value of
         the Wahba matrix (0 for collinear samples, 1/2 for directions spread in a plane
         or more)."""
-        sv = np.linalg.svd(self._H, compute_uv=False)
-        return float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
+        H = self._clusters_matrix()
+        if self._spread is None:  # cached until the clusters change
+            sv = np.linalg.svd(H, compute_uv=False)
+            self._spread = float(sv[1] / sv[0]) if sv[0] > 0 else 0.0
+        return self._spread
+
+    def _clusters_matrix(self) -> np.ndarray:
+        """The clusters' part of the Wahba matrix, ``sum_i w_i d^V_i d^I_i^T``, recomputed
+        only when the clusters have changed."""
+        if self._H_stale:
+            n = self._n
+            w = self._w[:n]
+            self._H = (self._x[:n, 3:] * w[:, None]).T @ self._x[:n, :3]
+            self._H_stale = False
+            self._spread = None
+        return self._H
 
     # -- nearest neighbours -----------------------------------------------------------------
     def _nearest(self, x: np.ndarray) -> tuple[int, float]:
@@ -311,7 +326,7 @@ class ImuOffsetCalibrator:
         self.n_samples += 1
         self.n_merged += merged
         self._H_stale = True
-        self._solve()
+        self._dirty = True  # R^W is re-solved when next read
         return merged
 
     def add_gravity(self, f_global: np.ndarray) -> None:
@@ -351,6 +366,14 @@ class ImuOffsetCalibrator:
         return self._g_sum / np.linalg.norm(self._g_sum)
 
     def _solve(self) -> None:
+        self._accept(wahba_from_matrix(self._wahba_matrix()))
+
+    def _accept(self, R_W: np.ndarray) -> None:
+        """Take eq. 10's solution of the current ``_wahba_matrix()``."""
+        self._R_W = R_W
+        self._dirty = False
+
+    def _wahba_matrix(self) -> np.ndarray:
         """Eq. 10 over the cluster pairs (weights = counts), plus the prior pseudo-pairs and
         the gravity pair. The Wahba matrix is a sum of weighted outer products
         ``w d^V d^I^T``: the clusters' part ``_H`` is recomputed only when the clusters have
@@ -358,11 +381,7 @@ class ImuOffsetCalibrator:
         prior pairs ``(R_prior e_i, e_i)`` with weight ``prior_weight / 3`` each add up to
         ``prior_weight / 3 R_prior``."""
         n = self._n
-        if self._H_stale:
-            w = self._w[:n]
-            self._H = (self._x[:n, 3:] * w[:, None]).T @ self._x[:n, :3]
-            self._H_stale = False
-        B = self._H + self._B_hinge
+        B = self._clusters_matrix() + self._B_hinge
         pw = self.config.prior_weight
         if pw > 0:
             B = B + (pw / 3.0) * self.R_prior
@@ -371,8 +390,7 @@ class ImuOffsetCalibrator:
             w_g = self.config.gravity_weight * max(
                 1.0, 50.0 * pw, float(self._w[:n].sum()) + self._hinge_w)
             B = B + w_g * np.outer(_UP, g)
-        self._dirty = False
-        self._R_W = wahba_from_matrix(B)
+        return B
 
 
 # ----------------------------------------------------------------------------- all sensors
@@ -481,8 +499,13 @@ class ImuCalibration:
 
     @property
     def R_W(self) -> np.ndarray:
-        """(S, 3, 3) current offsets."""
-        return np.stack([c.R_W for c in self.calibrators])
+        """(S, 3, 3) current offsets (the sensors with new samples solved in one batch)."""
+        dirty = [c for c in self.calibrators if c._dirty]
+        if dirty:
+            R = wahba_from_matrix(np.stack([c._wahba_matrix() for c in dirty]))
+            for c, R_c in zip(dirty, R):
+                c._accept(R_c)
+        return np.stack([c._R_W for c in self.calibrators])
 
     def step(
         self,

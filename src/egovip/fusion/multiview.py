@@ -44,11 +44,14 @@ into one 3D position per joint in the headset frame, then in the world with ``T_
    sigma_angle)^2`` for 3 cm and 2 px errors, and was measured best (docs/fusion.md).
    ``proj_unit="m"`` (the angle times the measured range) and ``"px"`` (the paper's
    literal balance) are there for comparison.
-   Joints are solved parents first, in three vectorised levels: the torso (neck, shoulders,
-   hips, which have w_l = 0 so do not depend on one another), then elbows and knees, then
-   wrists and ankles; each by a few Gauss-Newton iterations with the analytic fisheye
-   Jacobian (:func:`project_with_jacobian`), started from the accepted raw point nearest
-   the previous estimate.
+   A few Gauss-Newton iterations with the analytic fisheye Jacobian
+   (:func:`project_with_jacobian`), started from the accepted raw point nearest the previous
+   estimate. The length term needs the parent: ``schedule="joint"`` (default) solves every
+   joint at once, each iteration taking the parents' current iterate (a Jacobi sweep);
+   ``"levels"`` solves parents first, in three vectorised levels: the torso (neck,
+   shoulders, hips, which have w_l = 0 so do not depend on one another), then elbows and
+   knees, then wrists and ankles. Both have the same fixed points; the sweep makes a third
+   of the numpy calls.
 3. **Bone lengths** (4.3): initialised from a body model's rest lengths scaled by the ratio
    of the detected spine length to the model's, then the running mean of new measurements
    (raw detections against the fused parent, gated to ``length_gate`` of the current value;
@@ -95,6 +98,7 @@ LEVELS: tuple[tuple[str, ...], ...] = (
 )
 _LEVEL_IDX = tuple(np.array([sk.J[n] for n in lvl]) for lvl in LEVELS)
 _HIPS = np.array([sk.J["l_hip"], sk.J["r_hip"]])
+_IS_TORSO = np.isin(np.arange(sk.K), _LEVEL_IDX[0])
 
 
 # ----------------------------------------------------------------------------- detections
@@ -267,11 +271,10 @@ class CameraBatch:
         t2 = tm * tm
         k1, k2, k3, k4 = self.k
         self.slope = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
-        self.M_intr = np.zeros((len(cameras), 3, 3))  # (a, b, range) -> (u, v, range)
-        self.M_intr[:, 0, 0] = self.fx[:, 0]
-        self.M_intr[:, 0, 1] = self.skew[:, 0]
-        self.M_intr[:, 1, 1] = self.fy[:, 0]
-        self.M_intr[:, 2, 2] = 1.0
+        # Broadcast forms for the Jacobian: the camera axes in the headset frame (C, 1, 3)
+        # each, and the intrinsics (C, 1, 1).
+        self._R_rows = tuple(self.R_cam_head[:, None, i, :] for i in range(3))
+        self._fx3, self._fy3, self._skew3 = (v[..., None] for v in (self.fx, self.fy, self.skew))
         self.cameras = list(cameras)
 
     def __len__(self) -> int:
@@ -286,8 +289,6 @@ class CameraBatch:
         atan2(rho, z), s = theta_d / rho, (a, b) = s (x, y) and q = (theta_d' z / r^2 - s) /
         rho^2, ``da/dp = (s + x^2 q, x y q, -x theta_d' / r^2)`` and likewise for b.
         """
-        C = len(self.names)
-        N = len(X_head)
         d = X_head[None] - self.o_head[:, None]  # (C, N, 3) offsets from the optical centres
         p = np.matmul(d, self.R_cam_head_T)  # (C, N, 3) camera frame
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
@@ -304,24 +305,24 @@ class CameraBatch:
         td += self.slope * np.maximum(theta - self.theta_max, 0.0)
         dtd = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
         s = td / rho
-        dsdz = -dtd / r2
-        q = (dtd * z / r2 - s) / rho2
         a, b = x * s, y * s
-        m = np.empty((C, N, 3))
+        m = np.empty(p.shape)
         m[..., 0] = self.fx * a + self.skew * b + self.cx
         m[..., 1] = self.fy * b + self.cy
         m[..., 2] = rng
-        xyq = x * y * q
-        J_ab = np.empty((C, N, 3, 3))  # rows: d a, d b, d range (camera frame)
-        J_ab[..., 0, 0] = s + x * x * q
-        J_ab[..., 0, 1] = xyq
-        J_ab[..., 0, 2] = x * dsdz
-        J_ab[..., 1, 0] = xyq
-        J_ab[..., 1, 1] = s + y * y * q
-        J_ab[..., 1, 2] = y * dsdz
-        J_ab[..., 2, :] = p / rng[..., None]
-        # (a, b, range) -> (u, v, range), then camera -> headset axes: M_c @ J_ab @ R_cam_head.
-        J = np.matmul(np.matmul(self.M_intr[:, None], J_ab), self.R_cam_head[:, None])
+        # The Jacobian straight in headset axes: with the camera axes R0, R1, R2 (rows of
+        # R_cam_head), da/dX = s R0 + x w and db/dX = s R1 + y w, w = q (x R0 + y R1) -
+        # theta_d' / r^2 R2; d range / dX = d / range.
+        q = ((dtd * z / r2 - s) / rho2)[..., None]
+        R0, R1, R2 = self._R_rows
+        w = q * (x[..., None] * R0 + y[..., None] * R1) - (dtd / r2)[..., None] * R2
+        s3 = s[..., None]
+        da = s3 * R0 + x[..., None] * w
+        db = s3 * R1 + y[..., None] * w
+        J = np.empty(p.shape + (3,))
+        J[..., 0, :] = self._fx3 * da + self._skew3 * db
+        J[..., 1, :] = self._fy3 * db
+        J[..., 2, :] = d / rng[..., None]
         return m, J
 
 
@@ -392,7 +393,14 @@ class MultiViewConfig:
     robust_depth_m: float = 0.10
     """Cauchy scale of the depth residual, m (0: not robust)."""
     iterations: int = 3
-    """Gauss-Newton iterations per level."""
+    """Gauss-Newton iterations per level (``schedule="levels"``) or in all
+    (``"joint"``)."""
+    schedule: str = "joint"
+    """``joint``: every joint at once, each Gauss-Newton iteration taking the parents'
+    current iterate (a Jacobi sweep: the same fixed point as ``levels`` and a third of the
+    calls; equal errors to 0.01 cm on the comparison and validation captures,
+    docs/fusion.md); ``levels``: parents first, each level solved to the end before the
+    next."""
     rest_bone_lengths: tuple[float, ...] | None = None
     """The body model's rest bone lengths (16,) (``skeleton.BONES``); None: anny's default
     body (``skeleton.DEFAULT_BONE_LENGTHS``)."""
@@ -439,6 +447,9 @@ class MultiViewConfig:
                              f"got {self.proj_unit!r}")
         if self.iterations < 1:
             raise InputError("MultiViewConfig", f"iterations must be >= 1, got {self.iterations}")
+        if self.schedule not in ("levels", "joint"):
+            raise InputError("MultiViewConfig", f"schedule must be 'levels' or 'joint', got "
+                             f"{self.schedule!r}")
         if self.rest_bone_lengths is not None and len(self.rest_bone_lengths) != len(sk.BONES):
             raise InputError("MultiViewConfig", f"rest_bone_lengths needs {len(sk.BONES)} values")
         if not (np.isfinite(self.length_prior_weight) and self.length_prior_weight >= 1.0):
@@ -518,6 +529,7 @@ def solve_joints(
     X_parent: np.ndarray,
     length: np.ndarray,
     config: MultiViewConfig,
+    iterations: int | None = None,
 ) -> np.ndarray:
     """Minimise 4.3's energy for N independent joints (one level) by Gauss-Newton / IRLS.
 
@@ -530,6 +542,7 @@ def solve_joints(
             length or the previous position is unknown.
         X_prev, X_parent: (N, 3) previous and parent positions, headset frame.
         length: (N,) bone lengths, m.
+        iterations: Gauss-Newton iterations (default ``config.iterations``).
 
     Returns:
         (N, 3) the minimisers.
@@ -552,7 +565,7 @@ def solve_joints(
     max_step2 = config.max_step_m**2
     W = np.empty(meas.shape)
     eye = np.eye(3)
-    for _ in range(config.iterations):
+    for _ in range(config.iterations if iterations is None else iterations):
         m_hat, J = cams.project_with_jacobian(X)
         r = meas - m_hat  # (C, N, 3) residuals (u, v, depth)
         e_px = np.sqrt(r[..., 0] ** 2 + r[..., 1] ** 2)
@@ -739,6 +752,52 @@ class MultiViewFusion:
             s.reject_run[reacquired] = 0
         return keep, reacquired
 
+    def _solve_levels(self, solve, X_start, meas, keep, w_all, prev, held, bone_len):
+        """The energy, parents first: the torso, then elbows and knees, then wrists and
+        ankles, each level's parents this frame's solution (else the previous frame's)."""
+        X = np.full((sk.K, 3), np.nan)
+        for lvl, idx in enumerate(_LEVEL_IDX):
+            sel = idx[solve[idx]]
+            if len(sel) == 0:
+                continue
+            w = w_all[sel]
+            if lvl == 0:
+                X_par = np.zeros((len(sel), 3))  # torso: w_l = 0 (paper)
+                w[:, 1] = 0.0
+            else:  # this frame's fused parent, else the previous frame's
+                par = PARENT[sel]
+                X_par = np.where(np.isfinite(X[par]).all(-1, keepdims=True), X[par], held[par])
+                w[~np.isfinite(X_par).all(-1), 1] = 0.0
+            X[sel] = solve_joints(self.cams, X_start[sel], meas[:, sel], keep[:, sel], w,
+                                  prev[sel], X_par, bone_len[sel], self.config)
+            if lvl == 0 and self.spine_target_m is not None:
+                self._rescale_hips(X)
+        return X
+
+    def _solve_joint(self, solve, X_start, meas, keep, w_all, prev, held, bone_len):
+        """The energy for every joint at once (``schedule="joint"``): each Gauss-Newton
+        iteration takes the parents' current iterate (else the previous frame's), then the
+        hips are rescaled; at convergence the same point as ``_solve_levels``."""
+        X = np.full((sk.K, 3), np.nan)
+        sel = np.flatnonzero(solve)
+        if len(sel) == 0:
+            return X
+        torso = _IS_TORSO[sel]
+        par = np.where(torso, 0, PARENT[sel])  # the torso's parent is unused (w_l = 0)
+        w = w_all[sel]
+        w[torso, 1] = 0.0
+        par_now = solve[par] & ~torso
+        w[~(par_now | np.isfinite(held[par]).all(-1)), 1] = 0.0
+        m, k, p, L = meas[:, sel], keep[:, sel], prev[sel], bone_len[sel]
+        X[sel] = X_start[sel]
+        for _ in range(self.config.iterations):
+            X_par = np.where(par_now[:, None], X[par], held[par])
+            X[sel] = solve_joints(self.cams, X[sel], m, k, w, p, X_par, L, self.config,
+                                  iterations=1)
+            if self.spine_target_m is not None and solve[_HIPS].all():
+                self._rescale_hips(X)
+        return X
+
     def step(
         self,
         det: DetectionFrame,
@@ -800,24 +859,9 @@ class MultiViewFusion:
         w_all[~np.isfinite(prev).all(-1), 2] = 0.0
         bone_len = lengths[BONE_OF_JOINT]
 
-        X = np.full((sk.K, 3), np.nan)
         solve = keep.any(0)
-        for lvl, idx in enumerate(_LEVEL_IDX):
-            sel = idx[solve[idx]]
-            if len(sel) == 0:
-                continue
-            w = w_all[sel]
-            if lvl == 0:
-                X_par = np.zeros((len(sel), 3))  # torso: w_l = 0 (paper)
-                w[:, 1] = 0.0
-            else:  # this frame's fused parent, else the previous frame's
-                par = PARENT[sel]
-                X_par = np.where(np.isfinite(X[par]).all(-1, keepdims=True), X[par], held[par])
-                w[~np.isfinite(X_par).all(-1), 1] = 0.0
-            X[sel] = solve_joints(self.cams, X_start[sel], meas[:, sel], keep[:, sel], w,
-                                  prev[sel], X_par, bone_len[sel], cfg)
-            if lvl == 0 and self.spine_target_m is not None:
-                self._rescale_hips(X)
+        solver = self._solve_joint if cfg.schedule == "joint" else self._solve_levels
+        X = solver(solve, X_start, meas, keep, w_all, prev, held, bone_len)
         valid = np.isfinite(X).all(-1)
         if have_lengths:
             self._update_lengths(X, _mean_points(det.p_head, keep))

@@ -287,8 +287,11 @@ class OrientationNetwork:
     """
 
     def __init__(self, session, window: int, fps: float | None, metadata: dict[str, str],
-                 n_features: int = N_FEATURES):
+                 n_features: int = N_FEATURES, step_session=None):
         self._session = session
+        #: a session of the same model with the batch fixed to 1 for ``step`` (its shape
+        #: computations fold away: 0.54 against 0.64 ms a call, measured); else ``session``
+        self._step_session = step_session or session
         self.window = window
         self.fps = fps
         self.metadata = metadata
@@ -323,7 +326,13 @@ class OrientationNetwork:
             raise InputError(path, f"input must be x (B, n, {N_FEATURES} or "
                                    f"{N_FEATURES + N_BODY_CUES}), got {inp.name} {inp.shape}")
         fps = float(meta["fps"]) if "fps" in meta else None
-        return cls(session, int(meta.get("window", WINDOW)), fps, meta, int(inp.shape[2]))
+        step_session = None
+        if isinstance(inp.shape[0], str):  # a named free batch dimension: fix it for step()
+            opts.add_free_dimension_override_by_name(inp.shape[0], 1)
+            step_session = ort.InferenceSession(str(path), opts,
+                                                providers=["CPUExecutionProvider"])
+        return cls(session, int(meta.get("window", WINDOW)), fps, meta, int(inp.shape[2]),
+                   step_session)
 
     def reset(self) -> None:
         self._count = 0
@@ -365,7 +374,7 @@ class OrientationNetwork:
             raise InputError("OrientationNetwork.step",
                              f"R_world_root must be (3, 3), got {R_world_root.shape}")
         self.push(features_t)
-        y = self.predict_root(self.window_features()[None])[0]
+        y = self._step_session.run(None, {"x": self.window_features()[None]})[0][0]
         return decode_output(y, R_world_root)
 
     def run(self, features: np.ndarray, R_world_root: np.ndarray, batch: int = 512) -> np.ndarray:
