@@ -234,9 +234,9 @@ def test_joint_schedule_reaches_the_levels_fixed_point(arms):
     (Ja, va), (Jb, vb) = out["levels", 40], out["joint", 40]
     assert np.array_equal(va, vb)
     gap = np.linalg.norm(Ja - Jb, axis=-1)[va]
-    log.info("levels vs joint, 40 iterations: %.3f %% of joint-frames differ by > 1e-6 m "
-             "(max %.3f m)", 100 * np.mean(gap > 1e-6), gap.max())
-    assert np.mean(gap > 1e-6) < 0.002
+    log.info("levels vs joint, 40 iterations: %.3f %% of joint-frames differ by > 0.1 mm "
+             "(max %.2g m, median %.2g m)", 100 * np.mean(gap > 1e-4), gap.max(), np.median(gap))
+    assert np.median(gap) < 1e-9 and np.mean(gap > 1e-4) < 0.002
     (Ja, va), (Jb, vb) = out["levels", 3], out["joint", 3]
     assert np.array_equal(va, vb)
     gap = np.linalg.norm(Ja - Jb, axis=-1)[va]

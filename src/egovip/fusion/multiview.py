@@ -353,10 +353,12 @@ class MultiViewConfig:
     """Rig cameras whose detections are fused, in the detections' view order."""
     torso: JointWeights = JointWeights(w_d=1.0, w_l=0.0, w_t=10.0)
     """Neck, shoulders, hips (paper)."""
-    arm: JointWeights = JointWeights(w_d=2.0, w_l=2.0, w_t=1.0)
-    """Elbows, wrists (paper)."""
-    leg: JointWeights = JointWeights(w_d=1.0, w_l=5.0, w_t=2.0)
-    """Knees, ankles (paper)."""
+    arm: JointWeights = JointWeights(w_d=1.0, w_l=2.0, w_t=1.0)
+    """Elbows, wrists. The paper's depth weight is 2; 1 with ``proj_weight`` 10 was better on
+    the validation captures (docs/fusion.md: the detector's limb depths are worse than its
+    pixels, and biased per body)."""
+    leg: JointWeights = JointWeights(w_d=0.5, w_l=5.0, w_t=2.0)
+    """Knees, ankles. The paper's depth weight is 1; 0.5 measured better (as ``arm``)."""
     max_bone_change_deg: float = 30.0
     """Temporal filter: largest bone direction change between frames (paper: 30 deg)."""
     filter_min_bone_m: float = 0.15
@@ -382,10 +384,12 @@ class MultiViewConfig:
     """Unit of the projection residual: ``rad`` (default), the pixel residual over the focal
     length, an angle; ``m``, that angle times the measured range (the lateral offset in
     metres); ``px``, pixels, as the paper writes it (see the module docstring)."""
-    proj_weight: float = 3.0
-    """Weight of the projection term (the paper's is 1, in pixels). 3 in radians is
-    ``(sigma_depth / sigma_angle)^2`` for a detector with 3 cm depth and 2 px (1 deg)
-    errors; best of 1-30 on simulated detections, tied with ``m`` at 10 (docs/fusion.md)."""
+    proj_weight: float = 10.0
+    """Weight of the projection term (the paper's is 1, in pixels). ``(sigma_depth /
+    sigma_angle)^2`` would be 3 in radians for a detector with unbiased 3 cm depth and 2 px
+    (1 deg) errors, the best of 1-30 on simulated detections; the shipped detector's depths
+    are biased per body, and 10 (with the limbs' depth weights halved) was better on the
+    validation captures: ``ours`` 4.84 -> 4.73 cm, ``ours8`` 3.85 -> 3.70 (docs/fusion.md)."""
     max_step_m: float = 0.25
     """Longest Gauss-Newton step (a trust region against divergence)."""
     robust_px: float = 8.0
