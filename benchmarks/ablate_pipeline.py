@@ -25,6 +25,12 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``oracle-spine``: the hips pulled to the true spine length instead of the stature cue's.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
+``--detections MODEL.onnx`` detects every capture with that detector export first (cached as
+``results/<clip>/det_<model stem>.npz``; the wearer-scale correction of its card applied as
+in the pipeline): does a newly trained detector help end to end? ::
+
+    .venv/bin/python benchmarks/ablate_pipeline.py build/compare_val --variants base \
+        --detections build/det_ft2.onnx
 ``--gt-joints arms`` (or ``torso``, ``legs``, ``hips``, ``elbows``, ``wrists``, ``knees``,
 ``ankles``, joint names, comma separated) replaces only those joints' network detections by
 the ground-truth detector's: which joints' detection errors cost the most.
@@ -123,6 +129,22 @@ def with_true_joints(det, truth, joints: list[int]):
     return det
 
 
+def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
+    """The detections file of one capture: ``results/<clip>/<detections>.npz``, or for a
+    detector export ``MODEL.onnx`` its cache ``det_<stem>.npz``, made on first use."""
+    if not detections.endswith(".onnx"):
+        return folder / "results" / clip.name / f"{detections}.npz"
+    model = Path(detections)
+    path = folder / "results" / clip.name / f"det_{model.stem}.npz"
+    if not path.is_file():
+        from egovip.vision.detector import Detector, save_detections
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_detections(path, detect_capture(cap, Detector.from_file(model, threads=2),
+                                             progress=False))
+    return path
+
+
 def run_variant(folder: Path, variant: str, method: str, detections: str,
                 gt_joints: str = "") -> dict:
     parts = set(variant.split("+"))
@@ -147,7 +169,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
             noise = GroundTruthNoise(px_sigma=2.0, depth_sigma_m=0.02, seed=1)
             det = detect_capture(cap, GroundTruthDetector(noise), progress=False)
         else:
-            det = load_detections(folder / "results" / clip.name / f"{detections}.npz")
+            det = load_detections(cached_detections(folder, clip, cap, detections))
             if "no-depth-scale" in parts:
                 det = without_depth_scale(det, cap.rig)
             if gt_joints:
@@ -174,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", default="base,no-prior,no-floor,infer")
     ap.add_argument("--method", choices=["ours", "ours8"], default="ours")
     ap.add_argument("--detections", default="det_fast",
-                    help="'gt', or the name of the cached detections in results/<clip>/")
+                    help="'gt', the name of the cached detections in results/<clip>/, or a "
+                    "detector export MODEL.onnx to detect with (cached)")
     ap.add_argument("--gt-joints", default="", metavar="GROUPS",
                     help="replace these joints' network detections by ground-truth ones "
                     "(torso, arms, legs, hips, elbows, wrists, knees, ankles or joint names)")
