@@ -26,8 +26,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 ``--detections MODEL.onnx`` detects every capture with that detector export first (cached as
-``results/<clip>/det_<model stem>.npz``; the wearer-scale correction of its card applied as
-in the pipeline): does a newly trained detector help end to end? ::
+``results/<clip>/det_<model stem>-<hash of the file>.npz``; the wearer-scale correction of its
+card applied as in the pipeline): does a newly trained detector help end to end? ::
 
     .venv/bin/python benchmarks/ablate_pipeline.py build/compare_val --variants base \
         --detections build/det_ft2.onnx
@@ -39,6 +39,7 @@ the ground-truth detector's: which joints' detection errors cost the most.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -131,11 +132,14 @@ def with_true_joints(det, truth, joints: list[int]):
 
 def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
     """The detections file of one capture: ``results/<clip>/<detections>.npz``, or for a
-    detector export ``MODEL.onnx`` its cache ``det_<stem>.npz``, made on first use."""
+    detector export ``MODEL.onnx`` its cache ``det_<stem>-<hash>.npz`` (the hash of the
+    file's bytes, so a retrained model under the same name is detected afresh), made on
+    first use."""
     if not detections.endswith(".onnx"):
         return folder / "results" / clip.name / f"{detections}.npz"
     model = Path(detections)
-    path = folder / "results" / clip.name / f"det_{model.stem}.npz"
+    digest = hashlib.sha1(model.read_bytes()).hexdigest()[:10]
+    path = folder / "results" / clip.name / f"det_{model.stem}-{digest}.npz"
     if not path.is_file():
         from egovip.vision.detector import Detector, save_detections
 
@@ -203,6 +207,11 @@ def main(argv: list[str] | None = None) -> int:
                     "(torso, arms, legs, hips, elbows, wrists, knees, ankles or joint names)")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
+    if args.detections.endswith(".onnx"):
+        model = Path(args.detections)
+        if not model.is_file() or not model.with_suffix(".json").is_file():
+            raise SystemExit(f"{model}: detector export (.onnx with its .json card beside it) "
+                             "not found")
     if args.gt_joints and args.detections == "gt":
         raise SystemExit("--gt-joints replaces some joints of the network's detections; "
                          "with --detections gt every joint is already from the ground truth")
