@@ -31,6 +31,12 @@ card applied as in the pipeline): does a newly trained detector help end to end?
 
     .venv/bin/python benchmarks/ablate_pipeline.py build/compare_val --variants base \
         --detections build/det_ft2.onnx
+
+``--orient-net MODEL.onnx`` runs ``ours`` with that orientation network instead of the shipped
+one (``ReconstructorConfig.orient_net``): does a newly trained network help end to end? ::
+
+    .venv/bin/python benchmarks/ablate_pipeline.py build/compare_val --variants base \
+        --orient-net build/orient_ens/orient_net.onnx
 ``--gt-joints arms`` (or ``torso``, ``legs``, ``hips``, ``elbows``, ``wrists``, ``knees``,
 ``ankles``, joint names, comma separated) replaces only those joints' network detections by
 the ground-truth detector's: which joints' detection errors cost the most.
@@ -150,13 +156,13 @@ def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
 
 
 def run_variant(folder: Path, variant: str, method: str, detections: str,
-                gt_joints: str = "") -> dict:
+                gt_joints: str = "", orient_net: str | None = None) -> dict:
     parts = set(variant.split("+"))
     unknown = parts - KNOWN
     if unknown:
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
     cfg = ReconstructorConfig(
-        method=method, fit_shape=False, pose_params=False,
+        method=method, fit_shape=False, pose_params=False, orient_net=orient_net,
         infer_hidden_middle="infer" in parts,
         multiview=MultiViewConfig(length_prior="no-prior" not in parts,
                                   **({"hip_rescale_gain": 0.0} if "no-hip-rescale" in parts
@@ -205,8 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gt-joints", default="", metavar="GROUPS",
                     help="replace these joints' network detections by ground-truth ones "
                     "(torso, arms, legs, hips, elbows, wrists, knees, ankles or joint names)")
+    ap.add_argument("--orient-net", default=None, metavar="MODEL.onnx",
+                    help="run ours with this orientation network instead of the shipped one")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
+    if args.orient_net is not None and not Path(args.orient_net).is_file():
+        raise SystemExit(f"{args.orient_net}: orientation network not found")
     if args.detections.endswith(".onnx"):
         model = Path(args.detections)
         if not model.is_file() or not model.with_suffix(".json").is_file():
@@ -219,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout.write("| variant | position cm (tot / vis / occ / out) | orientation deg |\n"
                      "|---|---|---|\n")
     for v in args.variants.split(","):
-        r = run_variant(args.compare_dir, v, args.method, args.detections, args.gt_joints)
+        r = run_variant(args.compare_dir, v, args.method, args.detections, args.gt_joints,
+                        args.orient_net)
         out[v] = r
         p, o = r["position_cm"], r["orientation_deg"]
         sys.stdout.write(f"| {v} | {' / '.join(f'{p[c]:.2f}' for c in p)} | "
@@ -227,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()
     if args.json:
         args.json.write_text(json.dumps(dict(method=args.method, detections=args.detections,
-                                             results=out), indent=1) + "\n")
+                                             orient_net=args.orient_net, results=out),
+                                        indent=1) + "\n")
     return 0
 
 

@@ -70,3 +70,37 @@ def test_compare_rejects_unknown_motions_and_methods(tmp_path):
     with pytest.raises(InputError, match="neither a motion file"):
         expand_motions(["no_such_motion"])
     assert main(["compare", "--motions", "wave", "--out", str(tmp_path), "--methods", "magic"]) == 2
+
+
+def _ablate_module():
+    """benchmarks/ablate_pipeline.py, which is a script and not part of the package."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "ablate_pipeline.py"
+    spec = importlib.util.spec_from_file_location("ablate_pipeline", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_path):
+    ab = _ablate_module()
+    report = json.loads((compared / "report.json").read_text())["methods"]["ours"]
+    base = ab.run_variant(compared, "base", "ours", "det_fast")
+    # the same captures, detections and configuration as compare's ours
+    assert base["position_cm"]["total"] == pytest.approx(report["position_cm"]["total"]["mean"],
+                                                         abs=0.011)
+    # the shipped network named explicitly is the default one
+    from egovip.pipeline import default_orient_path
+
+    named = ab.run_variant(compared, "base", "ours", "det_fast",
+                           orient_net=str(default_orient_path()))
+    assert named == base
+    # true upper bones: those four bones' errors vanish, so the bone mean must fall
+    oracle = ab.run_variant(compared, "oracle-upper", "ours", "det_fast")
+    assert oracle["orientation_deg"]["total"] < base["orientation_deg"]["total"] - 0.5
+    with pytest.raises(SystemExit, match="orientation network not found"):
+        ab.main([str(compared), "--orient-net", str(tmp_path / "missing.onnx")])
+    with pytest.raises(SystemExit, match="unknown variant"):
+        ab.run_variant(compared, "base+magic", "ours", "det_fast")
