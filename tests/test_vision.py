@@ -738,6 +738,77 @@ def test_depth_scale_fit_recovers_a_known_bias_and_removes_it(peaked_onnx, datas
         fit_depth_scale(root, det, "train", image_step=1, min_samples=4, progress=False)
 
 
+def test_depth_scale_tip_term_recovers_a_known_bias_of_joints_without_their_tip(
+        peaked_onnx, dataset, tmp_path):
+    """Labels whose ranges are the network's divided by exp(a_j + b_j H + c_j m_j), m_j = 1
+    where the joint's tip (elbow for a shoulder, wrist for an elbow, ...) is not reported:
+    the fit gives c_j back where both states occur, the other joints get c_j = 0, the stereo
+    detector applies each view's own tip term, and a card without the term reads as zeros."""
+    import shutil
+
+    from egovip.vision.depth_scale import TIP_OF, DepthScale, fit_depth_scale, tip_missing
+
+    det = Detector.from_file(peaked_onnx)
+    root = tmp_path / "ds"
+    shutil.copytree(dataset, root)
+    src = tmp_path / "images"  # all 24 images of the fixture, for varied tip states
+    src.mkdir()
+    names = []
+    for split in ("train", "val"):
+        for f in sorted((root / "detector" / split / "job0").glob("*.png")):
+            names.append(f"{split}_{f.name}")
+            shutil.copy(f, src / names[-1])
+    outs = [det.run(det.preprocess(read_rgb(src / n))[None]) for n in names]
+    conf_all = np.concatenate([o[1] for o in outs])
+    det.threshold = float(np.median(conf_all))  # about half the joints reported
+    reported = conf_all > det.threshold
+    a_true = np.linspace(0.1, 0.3, sk.K)
+    b_true = -np.linspace(0.05, 0.15, sk.K)
+    c_true = np.where(TIP_OF >= 0, np.linspace(0.05, 0.2, sk.K), 0.0)
+    cam = default_rig().camera("left")
+    shutil.rmtree(root / "detector" / "train", ignore_errors=True)
+    for job, H in (("tall", 1.85), ("short", 1.45)):
+        dst = root / "detector" / "train" / job
+        dst.mkdir(parents=True)
+        rows = {"px": [], "depth": [], "code": []}
+        for name, (px_in, conf, depth) in zip(names, outs):
+            shutil.copy(src / name, dst / name)
+            m = tip_missing(conf[0] > det.threshold)
+            rows["px"].append(resize_pixels(px_in[0], det.input_size, cam.width))
+            rows["depth"].append(depth[0] * np.exp(-(a_true + b_true * H + c_true * m)))
+            rows["code"].append(np.zeros(sk.K, np.int8))
+        lab = {k: np.stack(v) for k, v in rows.items()}
+        np.savez(dst / "labels.npz", image=names, frame=np.arange(len(names)),
+                 inv_depth=np.clip((2 - lab["depth"]) / 2, 0, 1), **lab)
+        head = np.tile(np.eye(4), (len(names), 1, 1))
+        head[:, 2, 3] = H
+        (root / "sequences" / "train").mkdir(parents=True, exist_ok=True)
+        np.savez(root / "sequences" / "train" / f"{job}.npz", head_vslam=head)
+    scale = fit_depth_scale(root, det, "train", image_step=1, min_samples=4, progress=False)
+    miss = tip_missing(reported)
+    per_joint = np.array([scale.fit["samples_per_joint"][n] for n in sk.JOINTS])
+    n_miss = np.array([scale.fit["tip_missing_samples_per_joint"][n] for n in sk.JOINTS])
+    fitted = (TIP_OF >= 0) & (per_joint >= 4) & (n_miss >= 1) & (per_joint - n_miss >= 1)
+    assert fitted.sum() >= 2 and miss.any() and (~miss[:, TIP_OF >= 0]).any()
+    assert np.abs(scale.tip - c_true)[fitted].max() < 1e-4
+    assert np.abs(scale.intercept - a_true)[fitted].max() < 1e-4
+    assert np.all(scale.tip[TIP_OF < 0] == 0)
+    back = DepthScale.from_dict(json.loads(json.dumps(scale.to_dict())))
+    assert np.allclose(back.tip, scale.tip)
+    # The stereo pair: each view's factor has that view's own tip states.
+    det.depth_scale = back
+    img = np.ascontiguousarray(read_rgb(src / names[0]))
+    L, R = default_rig().camera("left"), default_rig().camera("right")
+    out = det.detect_pair(img, np.ascontiguousarray(img[:, ::-1]), L, R, wearer_height=1.85)
+    net_reported = outs[0][1][0] > det.threshold  # both views see the same (mirrored) image
+    f = back.factor(1.85, net_reported)
+    assert np.allclose(out.depth_factor[0], f)
+    assert np.allclose(out.depth_factor[1], f[sk.JOINT13_MIRROR])
+    assert not np.allclose(f, back.factor(1.85))  # the tip term changed something
+    old = {k: v for k, v in scale.to_dict().items() if k != "tip"}
+    assert np.all(DepthScale.from_dict(old).tip == 0)
+
+
 # -- warm start from an ONNX export -----------------------------------------------------------
 def _eval_loss(net: StackedHourglass3D, data: Path) -> float:
     ds = DetectorDataset(data, "train", 64)

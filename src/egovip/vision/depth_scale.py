@@ -20,6 +20,19 @@ fitted by least squares over the true positives (joints visible and reported vis
 training split (:func:`fit_depth_scale`; ``egovip train depth-scale``; joints with fewer than
 ``min_samples`` share the pooled fit). The coefficients live in the detector's model card
 (``depth_scale``), so they always belong to the weights they were measured on.
+
+**The tip term** (egovip addition, 2026-12-19). A limb joint whose next joint down the limb
+(``TIP_OF``: shoulder -> elbow, elbow -> wrist, hip -> knee, knee -> ankle) is not reported
+in the same view sits at the image's edge or behind the body, and the network puts it too
+far: on the validation captures an elbow seen without its wrist was 6.7 % too far against
+2.8 % too close with it (comparison clips: 9.2 % against 1.8 % too far). So each such joint
+gets one more coefficient, ``c_j``, on the indicator ``m_j`` (1 when its tip is not
+reported in that view)::
+
+    log(d_pred / d_true) = a_j + b_j H + c_j m_j
+
+fitted with the others where both states have ``min_samples / 4`` true positives
+(``c_j = 0`` otherwise, and in cards written before the term).
 """
 
 from __future__ import annotations
@@ -38,6 +51,23 @@ from egovip import skeleton as sk
 from egovip.errors import InputError
 
 log = logging.getLogger(__name__)
+
+#: The next joint down the limb of each joint (skeleton.JOINTS order; -1: none): the joint
+#: whose absence in a view gives the tip term ``c_j`` (module docstring).
+TIP_OF = np.array([sk.J.get({"l_shoulder": "l_elbow", "r_shoulder": "r_elbow",
+                             "l_elbow": "l_wrist", "r_elbow": "r_wrist", "l_hip": "l_knee",
+                             "r_hip": "r_knee", "l_knee": "l_ankle", "r_knee": "r_ankle"}
+                            .get(n, ""), -1) for n in sk.JOINTS])
+
+
+def tip_missing(reported: np.ndarray) -> np.ndarray:
+    """``m`` (..., K) bool: joint j has a tip (``TIP_OF``) and the tip is not reported, from
+    the per-view reported flags ``reported`` (..., K) in the same joint order."""
+    reported = np.asarray(reported, bool)
+    has = TIP_OF >= 0
+    out = np.zeros(reported.shape, bool)
+    out[..., has] = ~reported[..., TIP_OF[has]]
+    return out
 
 
 @dataclass(frozen=True)
@@ -145,27 +175,37 @@ class DepthScale:
     wearer: WearerHeightConfig = field(default_factory=WearerHeightConfig)
     fit: dict = field(default_factory=dict)
     """How it was fitted: data, split, images, samples per joint, residuals."""
+    tip: np.ndarray | None = None
+    """The tip coefficients ``c_j`` (K,) (module docstring); None: zeros."""
 
     def __post_init__(self) -> None:
         self.intercept = np.asarray(self.intercept, float)
         self.slope = np.asarray(self.slope, float)
-        for name in ("intercept", "slope"):
+        self.tip = np.zeros(sk.K) if self.tip is None else np.asarray(self.tip, float)
+        for name in ("intercept", "slope", "tip"):
             a = getattr(self, name)
             if a.shape != (sk.K,) or not np.all(np.isfinite(a)):
                 raise InputError("depth scale", f"'{name}' must be {sk.K} finite numbers, got "
                                  f"shape {a.shape}")
 
-    def factor(self, wearer_height_m: float | None) -> np.ndarray:
+    def factor(self, wearer_height_m: float | None,
+               reported: np.ndarray | None = None) -> np.ndarray:
         """(K,) multipliers of the network's ranges for a wearer of this headset height (ones
-        when the height is not known yet)."""
+        when the height is not known yet). ``reported`` (K,) bool, the joints the network
+        reports in this view (its own joint order), adds the tip term; None leaves it out."""
         if wearer_height_m is None or not np.isfinite(wearer_height_m):
             return np.ones(sk.K)
-        return np.exp(-(self.intercept + self.slope * float(wearer_height_m)))
+        log_ratio = self.intercept + self.slope * float(wearer_height_m)
+        if reported is not None:
+            log_ratio = log_ratio + self.tip * tip_missing(reported)
+        return np.exp(-log_ratio)
 
     def to_dict(self) -> dict:
-        return {"model": "log(d_pred / d_true) = intercept + slope * H",
+        return {"model": "log(d_pred / d_true) = intercept + slope * H + tip * (tip joint "
+                         "not reported)",
                 "joints": list(sk.JOINTS), "intercept": self.intercept.round(6).tolist(),
-                "slope": self.slope.round(6).tolist(),
+                "slope": self.slope.round(6).tolist(), "tip": self.tip.round(6).tolist(),
+                "tip_joints": [sk.JOINTS[t] if t >= 0 else None for t in TIP_OF],
                 "wearer_height": dataclasses.asdict(self.wearer), "fit": self.fit}
 
     @classmethod
@@ -179,8 +219,9 @@ class DepthScale:
             raise InputError(source, "'depth_scale' joints differ from skeleton.JOINTS")
         try:
             wearer = WearerHeightConfig(**d["wearer_height"])
+            tip = d.get("tip")  # cards written before the tip term have none
             return cls(np.asarray(d["intercept"], float), np.asarray(d["slope"], float), wearer,
-                       dict(d.get("fit", {})))
+                       dict(d.get("fit", {})), None if tip is None else np.asarray(tip, float))
         except InputError as e:
             raise InputError(source, e.problem) from None
         except (TypeError, ValueError) as e:
@@ -234,40 +275,50 @@ def fit_depth_scale(root: str | Path, model, split: str = "train", image_step: i
         raise InputError(root / "detector" / split, f"no images in split {split!r}")
     H_all = split_wearer_heights(root, split, labels["path"], labels["frame"], config)
     idx = idx[np.isfinite(H_all[idx])]
-    ratio, heights, joint = [], [], []
+    ratio, heights, joint, missing = [], [], [], []
     for start in tqdm(range(0, len(idx), batch), desc="fit depth scale", unit="batch",
                       disable=not progress):
         rows = idx[start:start + batch]
         images = np.stack([det.preprocess(read_rgb(Path(labels["path"][i]))) for i in rows])
         _, conf, depth = det.run(images)
         d_true = labels["depth"][rows]
-        tp = (conf > det.threshold) & (labels["code"][rows] == 0) & (depth > 0) & (d_true > 0)
+        reported = conf > det.threshold
+        tp = reported & (labels["code"][rows] == 0) & (depth > 0) & (d_true > 0)
         r, j = np.nonzero(tp)
         ratio.append(np.log(depth[r, j] / d_true[r, j]))
         heights.append(H_all[rows][r])
         joint.append(j)
-    y, H, J = (np.concatenate(a) for a in (ratio, heights, joint))
+        missing.append(tip_missing(reported)[r, j])
+    y, H, J, M = (np.concatenate(a) for a in (ratio, heights, joint, missing))
     ok = np.isfinite(y)
-    y, H, J = y[ok], H[ok], J[ok]
+    y, H, J, M = y[ok], H[ok], J[ok], M[ok].astype(float)
     if len(y) < 2 * min_samples or np.ptp(H) < 0.05:
         raise InputError(root / "detector" / split, f"{len(y)} true positives over headset "
                          f"heights {H.min() if len(H) else 0:.2f}-{H.max() if len(H) else 0:.2f} m"
                          ": too few, or too narrow a range, to fit a depth scale")
     A = np.stack([np.ones_like(H), H], axis=1)
     pooled = np.linalg.lstsq(A, y, rcond=None)[0]
-    coef = np.tile(pooled, (sk.K, 1))
+    coef = np.zeros((sk.K, 3))
+    coef[:, :2] = pooled
     counts = np.bincount(J, minlength=sk.K)
+    n_missing = np.bincount(J, weights=M, minlength=sk.K).astype(int)
+    A3 = np.concatenate([A, M[:, None]], axis=1)
     for j in np.flatnonzero(counts >= min_samples):
         m = J == j
-        coef[j] = np.linalg.lstsq(A[m], y[m], rcond=None)[0]
-    resid = y - np.einsum("ni,ni->n", A, coef[J])
+        both = min(n_missing[j], counts[j] - n_missing[j]) >= max(min_samples // 4, 1)
+        if TIP_OF[j] >= 0 and both:
+            coef[j] = np.linalg.lstsq(A3[m], y[m], rcond=None)[0]
+        else:
+            coef[j, :2] = np.linalg.lstsq(A[m], y[m], rcond=None)[0]
+    resid = y - np.einsum("ni,ni->n", A3, coef[J])
     fit = {"data": str(root), "split": split, "image_step": int(image_step),
            "images": int(len(idx)), "samples": int(len(y)),
            "samples_per_joint": {n: int(c) for n, c in zip(sk.JOINTS, counts)},
+           "tip_missing_samples_per_joint": {n: int(c) for n, c in zip(sk.JOINTS, n_missing)},
            "pooled": [float(pooled[0]), float(pooled[1])],
            "heights_m": [float(H.min()), float(H.max())],
            "log_ratio_std_before": float(y.std()), "log_ratio_std_after": float(resid.std()),
            "detector": det.name}
     log.info("depth scale: %d true positives, log-ratio std %.4f -> %.4f", len(y), y.std(),
              resid.std())
-    return DepthScale(coef[:, 0], coef[:, 1], config, fit)
+    return DepthScale(coef[:, 0], coef[:, 1], config, fit, coef[:, 2])

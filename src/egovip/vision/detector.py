@@ -297,7 +297,8 @@ class Detector:
         px_in, conf, depth = self.run(batch)
         factor = np.ones((2, sk.K))
         if self.depth_scale is not None and wearer_height is not None:
-            factor[:] = self.depth_scale.factor(wearer_height)  # network (left-camera) order
+            for v in range(2):  # network (left-camera) order, each view with its own tips
+                factor[v] = self.depth_scale.factor(wearer_height, conf[v] > self.threshold)
         depth = depth * factor
         px = np.empty((2, sk.K, 2))
         for v, cam in enumerate((cam_left, cam_right)):

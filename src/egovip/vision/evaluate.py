@@ -224,8 +224,9 @@ def evaluate_on_split(root, model, split: str = "test", threads: int = 2, batch:
         images = np.stack([det.preprocess(read_rgb(Path(labels["path"][i]))) for i in rows])
         px_in, conf, depth = det.run(images)
         if scale is not None:
-            depth = depth * np.stack([scale.factor(None if np.isnan(h) else h)
-                                      for h in heights[rows]])
+            depth = depth * np.stack([scale.factor(None if np.isnan(h) else h,
+                                                   conf[i] > det.threshold)
+                                      for i, h in enumerate(heights[rows])])
         px = resize_pixels(px_in, det.input_size, camera.width)
         px_gt, d_gt = labels["px"][rows].astype(float), labels["depth"][rows].astype(float)
         p = back_project(px, depth, camera)[0]
