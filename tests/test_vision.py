@@ -807,6 +807,8 @@ def test_depth_scale_tip_term_recovers_a_known_bias_of_joints_without_their_tip(
     assert not np.allclose(f, back.factor(1.85))  # the tip term changed something
     old = {k: v for k, v in scale.to_dict().items() if k != "tip"}
     assert np.all(DepthScale.from_dict(old).tip == 0)
+    with pytest.raises(InputError, match="'tip' must be 13 finite numbers"):
+        DepthScale.from_dict({**scale.to_dict(), "tip": [0.1, 0.2]}, "card")
 
 
 # -- warm start from an ONNX export -----------------------------------------------------------
