@@ -20,8 +20,13 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``no-depth-scale``: the detections' wearer-scale factors undone (``depth_factor``).
 * ``no-hip-rescale``: no hip move toward the stature cue's spine (``hip_rescale_gain`` 0).
 * ``infer``: elbows / knees placed from a seen wrist / ankle (``infer_hidden_middle``).
+* ``no-mirror``: one pass of the orientation network, without its mirror test-time
+  augmentation (``ReconstructorConfig.orient_mirror``).
+* ``two-pass``: the offline two-pass calibration (``ReconstructorConfig.calibration_passes``
+  2: the offsets learnt over the whole capture from its first frame on).
 * ``oracle-rw``: the IMU offsets ``R^W`` replaced by the truth (perfect calibration, 4.4).
 * ``oracle-upper``: the orientation network's upper bones replaced by the truth (4.5).
+* ``oracle-arms`` / ``oracle-thighs``: only the upper arms / only the thighs replaced.
 * ``oracle-spine``: the hips pulled to the true spine length instead of the stature cue's.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
@@ -79,7 +84,8 @@ def without_depth_scale(det, rig):
     return det
 
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
-         "infer", "oracle-rw", "oracle-upper", "oracle-spine"}
+         "infer", "no-mirror", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
+         "oracle-thighs", "oracle-spine"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -95,16 +101,17 @@ class _TrueOffsets(ImuCalibration):
 class _TrueUpperBones:
     """Stands in for the orientation network: the true upper bones of frame i."""
 
-    def __init__(self, net, bone_rot: np.ndarray) -> None:
+    def __init__(self, net, bone_rot: np.ndarray, which=(0, 1, 2, 3)) -> None:
         self.net, self.bone_rot, self.i = net, bone_rot, 0
+        self.which = list(which)  # blocks of UPPER_BONES to replace (0, 1 arms; 2, 3 thighs)
 
     def reset(self) -> None:
         self.net.reset()
         self.i = 0
 
     def step(self, x, R_root):
-        self.net.step(x, R_root)
-        out = self.bone_rot[self.i][UPPER_LIMB_IDX]
+        out = np.array(self.net.step(x, R_root))
+        out[self.which] = self.bone_rot[self.i][UPPER_LIMB_IDX][self.which]
         self.i += 1
         return out
 
@@ -163,7 +170,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
     cfg = ReconstructorConfig(
         method=method, fit_shape=False, pose_params=False, orient_net=orient_net,
-        infer_hidden_middle="infer" in parts,
+        infer_hidden_middle="infer" in parts, orient_mirror="no-mirror" not in parts,
+        calibration_passes=2 if "two-pass" in parts else 1,
         multiview=MultiViewConfig(length_prior="no-prior" not in parts,
                                   **({"hip_rescale_gain": 0.0} if "no-hip-rescale" in parts
                                      else {}),
@@ -192,8 +200,10 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
             rec.calib.true_R_W = np.asarray(gt["imu_offsets"])[rec._imu_idx]
         if "oracle-spine" in parts:
             rec.spine_oracle_m = float(np.asarray(gt["bone_lengths"])[0])
-        if "oracle-upper" in parts and method == "ours":
-            rec._orient = _TrueUpperBones(rec._orient, np.asarray(gt["bone_rot"]))
+        for part, which in (("oracle-upper", (0, 1, 2, 3)), ("oracle-arms", (0, 1)),
+                            ("oracle-thighs", (2, 3))):
+            if part in parts and method == "ours":
+                rec._orient = _TrueUpperBones(rec._orient, np.asarray(gt["bone_rot"]), which)
         errs.append(frame_errors(gt, rec.run(cap, detections=det, progress=False)))
     s = summarize(errs, variant)
     return {k: {c: round(s[k][c]["mean"], 2) for c in ("total", "visible", "occluded", "outside")}

@@ -51,6 +51,24 @@ def test_compare_rerun_reuses_finished_work(compared):
     assert (result.stat().st_mtime_ns, capture.stat().st_mtime_ns) == before
 
 
+def test_compare_recomputes_a_result_made_with_another_configuration(compared):
+    """A cached result is reused only if its saved configuration is the one this run uses."""
+    from egovip.pipeline import load_result, save_result
+
+    stale = compared / "results" / "wave" / "ours.npz"
+    kept = compared / "results" / "wave" / "ours8.npz"
+    res = load_result(stale)
+    res.config["reconstructor"]["orient_mirror"] = not res.config["reconstructor"]["orient_mirror"]
+    save_result(res, stale)
+    before = (stale.stat().st_mtime_ns, kept.stat().st_mtime_ns)
+    assert main(["compare", "--motions", "wave", "kick", "--seconds", "1", "--out", str(compared),
+                 "--lod", "low", "--seed", "3"]) == 0
+    assert stale.stat().st_mtime_ns != before[0] and kept.stat().st_mtime_ns == before[1]
+    from egovip.compare import cached_result_is_current
+
+    assert cached_result_is_current(load_result(stale), "ours")
+
+
 def test_findings_are_checked_not_asserted():
     def rep(tot, occ, out, std, ori):
         by = {"total": {"mean": tot, "std": std, "count": 1}, "visible": {"mean": 1.0, "std": 1, "count": 1},
@@ -100,6 +118,12 @@ def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_pat
     # true upper bones: those four bones' errors vanish, so the bone mean must fall
     oracle = ab.run_variant(compared, "oracle-upper", "ours", "det_fast")
     assert oracle["orientation_deg"]["total"] < base["orientation_deg"]["total"] - 0.5
+    # true upper arms only / thighs only: each lowers it, neither as much as all four
+    for part in ("oracle-arms", "oracle-thighs"):
+        half = ab.run_variant(compared, part, "ours", "det_fast")["orientation_deg"]["total"]
+        assert oracle["orientation_deg"]["total"] < half < base["orientation_deg"]["total"], part
+    # one pass of the network (no mirror augmentation) is another estimate
+    assert ab.run_variant(compared, "no-mirror", "ours", "det_fast") != base
     with pytest.raises(SystemExit, match="orientation network not found"):
         ab.main([str(compared), "--orient-net", str(tmp_path / "missing.onnx")])
     with pytest.raises(SystemExit, match="unknown variant"):

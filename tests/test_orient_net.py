@@ -196,6 +196,49 @@ def test_features_invariant_to_heading(seq, augment):
     assert np.abs(f2.x[:, od.ACC] - f0.x[:, od.ACC]).max() > 1.0
 
 
+def mirror_sequence(seq: od.OrientSequence) -> od.OrientSequence:
+    """The same capture mirrored across the sagittal plane, left and right swapped
+    (docs/conventions.md), built independently of ``od.mirror_features``: the mirrored world's
+    lower-bone sensors report ``S R S`` with identity offsets and mounts, and the specific
+    force that gives the mirrored free acceleration."""
+    S = sk.mirror_matrix()
+    sw = od.BONE4_MIRROR
+    R_low, a_low = od.lower_bone_inputs(seq.quat_wxyz, seq.acc_sensor, seq.R_W, seq.R_bone_sensor)
+    R_m = (S @ R_low @ S)[:, sw]
+    f_m = ((a_low - od.GRAVITY_WORLD) @ S)[:, sw]  # S f_world (gravity is along z)
+    return od.OrientSequence(
+        name=seq.name + "_m", fps=seq.fps, joints_world=sk.mirror_points(seq.joints_world),
+        R_world_upper=(S @ seq.R_world_upper @ S)[:, sw],
+        visibility=seq.visibility[:, :, sk.JOINT13_MIRROR],
+        quat_wxyz=geo.matrix_to_quat_wxyz(R_m),
+        acc_sensor=np.einsum("tsji,tsj->tsi", R_m, f_m),
+        R_W=np.tile(np.eye(3), (4, 1, 1)), R_bone_sensor=np.tile(np.eye(3), (4, 1, 1)),
+        p_world_head=seq.p_world_head @ S)
+
+
+def test_mirror_features_equal_the_features_of_the_mirrored_sequence(seq):
+    # The jumping jack is nearly symmetric: give the headset a sideways sway (a head velocity
+    # across the root's x axis), so the cue the mirror negates is not 0.
+    t = np.arange(seq.n_frames) / seq.fps
+    sway = 0.05 * np.sin(2 * np.pi * t)[:, None] * sk.root_rotation(seq.joints_world)[:, :, 0]
+    seq = dataclasses.replace(seq, p_world_head=seq.p_world_head + sway)
+    assert np.abs(od.sequence_features(seq, body_cues=True).x[:, od.BODY_CUES.start]).max() > 0.1
+    for cues in (False, True):
+        f0 = od.sequence_features(seq, body_cues=cues)
+        f1 = od.sequence_features(mirror_sequence(seq), body_cues=cues)
+        assert f0.seen.any() and not f0.seen.all()  # both codes of the visual block occur
+        np.testing.assert_allclose(od.mirror_features(f0.x), f1.x, atol=2e-5)
+        np.testing.assert_allclose(od.mirror_outputs(f0.y), f1.y, atol=2e-5)
+        np.testing.assert_array_equal(od.mirror_features(od.mirror_features(f0.x)), f0.x)
+        np.testing.assert_array_equal(od.mirror_outputs(od.mirror_outputs(f0.y)), f0.y)
+        # A motion that is not left-right symmetric: mirroring changes its features.
+        assert np.abs(od.mirror_features(f0.x) - f0.x).max() > 0.1
+    with pytest.raises(InputError, match="mirror_features"):
+        od.mirror_features(np.zeros((3, 71)))
+    with pytest.raises(InputError, match="mirror_outputs"):
+        od.mirror_outputs(np.zeros(35))
+
+
 def test_augmentation_corrupts_as_configured(seq):
     clean = od.sequence_features(seq)
     aug = od.OrientAugmentConfig(dir_noise_deg=(6.0, 6.0), dir_smooth_deg=0.0, outlier_prob=0.0,
@@ -396,6 +439,37 @@ def test_onnx_equals_torch_and_step_equals_batch(tmp_path, seq):
     with pytest.raises(InputError, match="features"):
         net.step(np.zeros(71), np.eye(3))
     assert not net.body_cues and net.n_features == 72
+
+
+def test_mirror_augmented_network_is_exactly_left_right_symmetric(tmp_path, seq):
+    """With the mirror test-time augmentation the output for the mirrored capture is the
+    mirrored output (an untrained network is not symmetric by itself), online == offline, and
+    the output is the mean of the two passes."""
+    torch.manual_seed(1)
+    model = OrientTransformer(OrientNetConfig(d_model=16, n_heads=2, n_layers=1, d_ff=32,
+                                              body_cues=True)).eval()
+    path = export_onnx(model, tmp_path / "m.onnx")
+    plain, tta = OrientationNetwork.from_file(path), OrientationNetwork.from_file(path, mirror=True)
+    assert tta.mirror and not plain.mirror
+    f0 = od.sequence_features(seq, body_cues=True)
+    f1 = od.sequence_features(mirror_sequence(seq), body_cues=True)
+    S = sk.mirror_matrix()
+    R_root1 = S @ f0.R_world_root @ S
+
+    def mirrored(R):  # world upper-bone rotations of the mirrored capture, mapped back
+        return (S @ R @ S)[:, od.BONE4_MIRROR]
+
+    gap_plain = geo.relative_angle(mirrored(plain.run(f1.x, R_root1)), plain.run(f0.x, f0.R_world_root))
+    gap_tta = geo.relative_angle(mirrored(tta.run(f1.x, R_root1)), tta.run(f0.x, f0.R_world_root))
+    assert np.degrees(gap_plain).max() > 0.5
+    assert np.degrees(gap_tta).max() < 0.01
+    R_run = tta.run(f0.x, f0.R_world_root)
+    tta.reset()
+    R_step = np.stack([tta.step(f0.x[t], f0.R_world_root[t]) for t in range(seq.n_frames)])
+    assert np.degrees(geo.relative_angle(R_step, R_run)).max() < 0.01
+    w = f0.x[od.window_indices(seq.n_frames)]
+    mean = 0.5 * (plain.predict_root(w) + od.mirror_outputs(plain.predict_root(od.mirror_features(w))))
+    np.testing.assert_allclose(R_run, od.decode_output(mean, f0.R_world_root), atol=1e-6)
 
 
 def test_body_cue_network_onnx(tmp_path, seq):

@@ -401,3 +401,31 @@ def test_a_saved_calibration_warm_starts_the_next_capture(cap8, gt_det, tmp_path
                  "--detections", str(det_path), "--no-shape", "--calibration-out",
                  str(tmp_path / "x.npz")]) == 2
     assert "no IMU calibration" in capsys.readouterr().err
+
+
+def test_two_calibration_passes_equal_a_warm_start_from_the_first_pass(cap8, gt_det, tmp_path):
+    """``calibration_passes=2`` (offline) is a run started from the calibration a first run
+    over the same capture learnt, frame by frame; its first frames' offsets are the learnt
+    ones, nearer the truth than a cold start's."""
+    cold = Reconstructor(cap8.rig, _config("ours"), fps=cap8.fps)
+    true_rw = np.asarray(cap8.groundtruth["imu_offsets"])[cold._imu_idx]  # the 4 sensors used
+    first_cold = []
+    cold.run(cap8, detections=gt_det, progress=False,
+             on_frame=lambda i, s, r: first_cold.append(r.imu.R_W) if i == 0 else None)
+    path = cold.save_calibration(tmp_path / "calib.npz")
+    warm = Reconstructor(cap8.rig, _config("ours", calibration=str(path)), fps=cap8.fps)
+    ref = warm.run(cap8, detections=gt_det, progress=False)
+    two = Reconstructor(cap8.rig, _config("ours", calibration_passes=2), fps=cap8.fps)
+    first_two = []
+    res = two.run(cap8, detections=gt_det, progress=False,
+                  on_frame=lambda i, s, r: first_two.append(r.imu.R_W) if i == 0 else None)
+    np.testing.assert_array_equal(res.joints, ref.joints)
+    np.testing.assert_array_equal(res.bone_rot, ref.bone_rot)
+    assert res.config["reconstructor"]["calibration_passes"] == 2
+    err_cold = rotation_angle_deg(first_cold[0], true_rw).mean()
+    err_two = rotation_angle_deg(first_two[0], true_rw).mean()
+    assert err_two < 0.5 * err_cold, (err_two, err_cold)
+    with pytest.raises(InputError, match="calibration-passes"):
+        _config("ours", calibration_passes=0)
+    with pytest.raises(InputError, match="no IMU calibration to learn"):
+        Reconstructor(cap8.rig, _config("hg3d", calibration_passes=2))

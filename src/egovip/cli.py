@@ -282,6 +282,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         if args.method == "dip":
             from egovip.baselines.dip import reconstruct_dip
 
+            if args.calibration_passes != 1:
+                raise InputError("--calibration-passes", "dip uses pre-calibrated sensors: it "
+                                 "has no IMU calibration to learn first")
             if args.calibration_in or args.calibration_out:
                 raise InputError("--calibration-in/--calibration-out", "dip uses pre-calibrated "
                                  "sensors: it has no IMU calibration to load or save")
@@ -296,6 +299,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         else:
             cfg = ReconstructorConfig(method=args.method, detector=args.detector,
                                       orient_net=args.orient_net, detector_threads=args.threads,
+                                      orient_mirror=not args.no_orient_mirror,
+                                      calibration_passes=args.calibration_passes,
                                       fit_shape=not args.no_shape, pose_params=not args.no_shape,
                                       calibration=args.calibration_in)
             rec = Reconstructor(cap.rig, cfg, fps=cap.fps)
@@ -674,6 +679,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="default: the method's shipped detector")
     rc.add_argument("--orient-net", default=None, metavar="MODEL.onnx",
                     help="default: the shipped orientation network")
+    rc.add_argument("--no-orient-mirror", action="store_true",
+                    help="one pass of the orientation network, without the mirrored window "
+                         "(docs/orient_net.md)")
     rc.add_argument("--dip-model", default=None, metavar="MODEL.onnx", help="default: shipped")
     rc.add_argument("--detections", default=None, metavar="DET.npz",
                     help="use these detections (egovip detect) instead of running the detector")
@@ -683,6 +691,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "worn the same way)")
     rc.add_argument("--calibration-out", default=None, metavar="CALIB.npz",
                     help="write the IMU calibration learnt over this capture")
+    rc.add_argument("--calibration-passes", type=int, default=1, metavar="N",
+                    help="offline: go over the capture N-1 times to learn the IMU calibration "
+                         "first, then reconstruct from it (default 1: the online estimate)")
     rc.add_argument("--no-shape", action="store_true",
                     help="skip the shape fit and the body model's pose parameters")
     rc.add_argument("--stream", default=None, metavar="URL",

@@ -136,6 +136,20 @@ def run_method(cap, method: str, clip_dir: Path, threads: int = 2):
     return reconstruct(cap, ReconstructorConfig(method=method), detections=det, progress=False)
 
 
+def cached_result_is_current(result, method: str) -> bool:
+    """A result file of an earlier run can be reused only if it was made with the
+    configuration this run would use (``ReconstructorConfig(method)`` as saved in the result;
+    DIP results are always reused): a cached ``ours`` from before a change of a default is
+    recomputed, not silently mixed into the tables."""
+    if method == "dip":
+        return True
+    from egovip.pipeline import ReconstructorConfig
+
+    expected = json.loads(json.dumps(ReconstructorConfig(method=method).to_dict()))
+    saved = (result.config or {}).get("reconstructor") if isinstance(result.config, dict) else None
+    return saved == expected
+
+
 def run_compare(cfg: CompareConfig) -> dict:
     """Captures, results, tables, findings and plots; returns ``report.json``'s content."""
     from tqdm import tqdm
@@ -164,9 +178,12 @@ def run_compare(cfg: CompareConfig) -> dict:
         res_dir = out / "results" / clip.name
         res_dir.mkdir(parents=True, exist_ok=True)
         path = res_dir / f"{method}.npz"
-        if path.exists():
-            result = load_result(path)
-        else:
+        result = load_result(path) if path.exists() else None
+        if result is not None and not cached_result_is_current(result, method):
+            log.info("%s: %s was made with another configuration: recomputing", clip.name,
+                     path.name)
+            result = None
+        if result is None:
             result = run_method(cap, method, res_dir, cfg.threads)
             save_result(result, path)
         clip.results[method] = path

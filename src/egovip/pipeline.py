@@ -145,6 +145,11 @@ class ReconstructorConfig:
     """Detector ONNX file; None: the method's shipped one (``default_detector_path``)."""
     orient_net: str | None = None
     """Orientation network ONNX file; None: the shipped ``orient_net.onnx``."""
+    orient_mirror: bool = True
+    """Mirror test-time augmentation of the orientation network (egovip addition,
+    docs/orient_net.md): each window also goes in mirrored left to right and the output is the
+    mean of the two; an exactly left-right symmetric estimator for ~0.5 ms more a frame.
+    Chosen on the validation captures (4.71 -> 4.66 cm); False: one pass, as the paper."""
     detector_threads: int = 2
     multiview: MultiViewConfig = field(default_factory=MultiViewConfig)
     imu_calib: ImuCalibConfig = field(default_factory=ImuCalibConfig)
@@ -162,6 +167,13 @@ class ReconstructorConfig:
     """A saved IMU calibration (``Reconstructor.save_calibration``, ``egovip reconstruct
     --calibration-out``) to start from at every ``reset()`` instead of from nothing: the same
     sensors worn the same way in an earlier capture (egovip addition; docs/pipeline.md)."""
+    calibration_passes: int = 1
+    """Offline only (``run``; egovip addition, docs/pipeline.md): with 2, ``run`` first goes
+    over the whole capture to learn the IMU calibration, then reconstructs it starting from
+    that calibration, as ``calibration`` would from a saved file. The first seconds of a
+    recording then get the offsets learnt from all of it, not those of a calibration that has
+    seen nothing yet. 1 (the default) is the online estimate: ``run`` equals ``step`` frame by
+    frame. Each further pass costs one more run over the capture."""
     fit_shape: bool = True
     """Fit the body shape (eq. 4) over the sequence at the end of ``run`` (needs anny)."""
     pose_params: bool = True
@@ -171,6 +183,9 @@ class ReconstructorConfig:
         if self.method not in METHODS:
             raise InputError("--method", f"unknown method {self.method!r}; Reconstructor "
                              f"methods: {', '.join(METHODS)} (dip: egovip.baselines.dip)")
+        if not isinstance(self.calibration_passes, int) or self.calibration_passes < 1:
+            raise InputError("--calibration-passes", "must be a whole number of at least 1, "
+                             f"got {self.calibration_passes!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -441,6 +456,9 @@ class Reconstructor:
         if cfg.calibration and self.calib is None:
             raise InputError("--calibration-in", f"method {cfg.method!r} has no IMU calibration "
                              "to start from a saved one")
+        if cfg.calibration_passes > 1 and self.calib is None:
+            raise InputError("--calibration-passes", f"method {cfg.method!r} has no IMU "
+                             "calibration to learn first")
         self._orient = orient_net
         if cfg.method == "ours" and self._orient is None:
             from egovip.fusion.orient_net import OrientationNetwork
@@ -450,7 +468,7 @@ class Reconstructor:
             if not path.is_file():
                 raise InputError(path, "orientation network not found (train one with egovip "
                                  "train orient, or pass --orient-net)")
-            self._orient = OrientationNetwork.from_file(path)
+            self._orient = OrientationNetwork.from_file(path, mirror=cfg.orient_mirror)
         body_cues = bool(getattr(self._orient, "body_cues", False))
         if body_cues and cfg.floor.floor_z is None:
             raise InputError("orientation network", "takes body cues (head and hip heights), "
@@ -638,6 +656,10 @@ class Reconstructor:
             return None
         return prior.spine_from_head_height(H)
 
+    def _load_calibration_state(self, states: list[dict]) -> None:
+        for c, st in zip(self.calib.calibrators, states, strict=True):
+            c.load_state_dict(st)
+
     def save_calibration(self, path: str | Path) -> Path:
         """Write the IMU calibration learnt so far (``ReconstructorConfig.calibration`` of a
         later capture of the same wearer and sensors starts from it)."""
@@ -657,7 +679,20 @@ class Reconstructor:
         T = capture.n_frames
         if detections is not None and detections.n_frames != T:
             raise InputError("detections", f"{detections.n_frames} frames, the capture has {T}")
+        learnt = None
+        passes = self.config.calibration_passes if self.calib is not None else 1
+        for p in range(passes - 1):  # calibration passes (offline): only R^W is kept
+            self.reset()
+            if learnt is not None:
+                self._load_calibration_state(learnt)
+            for i in tqdm(range(T), desc=f"calibrate {self.method} ({p + 1}/{passes - 1})",
+                          unit="frame", disable=not progress, leave=False):
+                self.step(frame_from_capture(capture, i,
+                                             None if detections is None else detections.frame(i)))
+            learnt = [c.state_dict() for c in self.calib.calibrators]
         self.reset()
+        if learnt is not None:
+            self._load_calibration_state(learnt)
         states: list[BodyState] = []
         reports: list[StepReport] = []
         for i in tqdm(range(T), desc=f"reconstruct {self.method}", unit="frame",

@@ -205,6 +205,50 @@ def orient_targets(R_world_upper: np.ndarray, R_world_root: np.ndarray) -> np.nd
     return R_N.reshape(len(R_N), 36)
 
 
+def mirror_features(x: np.ndarray) -> np.ndarray:
+    """The features (..., 72 | 77) the mirrored body would give (egovip addition: the mirror
+    test-time augmentation, docs/orient_net.md).
+
+    Mirroring the world across the sagittal plane with ``S = diag(-1, 1, 1)`` and swapping left
+    and right (docs/conventions.md) turns the root into ``S R_root S`` and every bone into
+    ``S R S``, so in the root frame: ``R^N -> S R^N S``; the angular velocity, an axial vector,
+    ``w -> -S w``; accelerations and visual directions (polar vectors) ``v -> S v``; the
+    unseen code ``1e-3 (1, 1, 1)`` stays as it is; the head velocity ``-> S v``; the two
+    heights are unchanged. Limb blocks are swapped (``BONE4_MIRROR``). Mirroring twice is the
+    identity (tested, with features computed from a mirrored sequence)."""
+    x = np.asarray(x)
+    if x.shape[-1] not in (N_FEATURES, N_FEATURES + N_BODY_CUES):
+        raise InputError("mirror_features", f"features must be (..., {N_FEATURES} or "
+                         f"{N_FEATURES + N_BODY_CUES}), got {x.shape}")
+    lead = x.shape[:-1]
+    S = np.array([-1.0, 1.0, 1.0], dtype=x.dtype)
+    out = x.copy()
+    R = x[..., ROT].reshape(*lead, 4, 3, 3)
+    out[..., ROT] = (R * S[:, None] * S)[..., BONE4_MIRROR, :, :].reshape(*lead, 36)
+    w = x[..., OMEGA].reshape(*lead, 4, 3)
+    out[..., OMEGA] = (-w * S)[..., BONE4_MIRROR, :].reshape(*lead, 12)
+    a = x[..., ACC].reshape(*lead, 4, 3)
+    out[..., ACC] = (a * S)[..., BONE4_MIRROR, :].reshape(*lead, 12)
+    d = x[..., VIS_DIR].reshape(*lead, 4, 3)
+    seen = np.linalg.norm(d, axis=-1, keepdims=True) > 0.5  # the skip's own seen test
+    out[..., VIS_DIR] = np.where(seen, d * S, d)[..., BONE4_MIRROR, :].reshape(*lead, 12)
+    if x.shape[-1] == N_FEATURES + N_BODY_CUES:
+        out[..., BODY_CUES.start] = -x[..., BODY_CUES.start]  # head velocity x; y, z and
+        # the heights keep their values
+    return out
+
+
+def mirror_outputs(y: np.ndarray) -> np.ndarray:
+    """Outputs or targets (..., 36) of the mirrored body mapped back (or forth: an
+    involution): ``S R S`` per upper bone, left and right swapped (``mirror_features``)."""
+    y = np.asarray(y)
+    if y.shape[-1] != N_OUTPUTS:
+        raise InputError("mirror_outputs", f"outputs must be (..., {N_OUTPUTS}), got {y.shape}")
+    S = np.array([-1.0, 1.0, 1.0], dtype=y.dtype)
+    R = y.reshape(*y.shape[:-1], 4, 3, 3) * S[:, None] * S
+    return R[..., BONE4_MIRROR, :, :].reshape(y.shape)
+
+
 def decode_output(y: np.ndarray, R_world_root: np.ndarray | None = None) -> np.ndarray:
     """Network outputs (..., 36) -> rotations (..., 4, 3, 3): reshaped, projected to SO(3) by
     SVD, and turned into the world with ``R_world_root`` (..., 3, 3) if given (eq. 11 inverted)."""

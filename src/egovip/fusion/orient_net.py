@@ -49,6 +49,8 @@ from egovip.fusion.orient_data import (
     VIS_DIR,
     WINDOW,
     decode_output,
+    mirror_features,
+    mirror_outputs,
 )
 
 log = logging.getLogger(__name__)
@@ -287,8 +289,12 @@ class OrientationNetwork:
     """
 
     def __init__(self, session, window: int, fps: float | None, metadata: dict[str, str],
-                 n_features: int = N_FEATURES, step_session=None):
+                 n_features: int = N_FEATURES, step_session=None, mirror: bool = False):
         self._session = session
+        #: mirror test-time augmentation: every window also goes in mirrored
+        #: (``orient_data.mirror_features``) and the output is the mean of the direct one and
+        #: the mirrored one mapped back (egovip addition; docs/orient_net.md)
+        self.mirror = bool(mirror)
         #: a session of the same model with the batch fixed to 1 for ``step`` (its shape
         #: computations fold away: 0.54 against 0.64 ms a call, measured); else ``session``
         self._step_session = step_session or session
@@ -303,9 +309,11 @@ class OrientationNetwork:
         self._count = 0
 
     @classmethod
-    def from_file(cls, path: str | Path, threads: int = 1) -> OrientationNetwork:
+    def from_file(cls, path: str | Path, threads: int = 1,
+                  mirror: bool = False) -> OrientationNetwork:
         """Load ``orient_net.onnx`` (written by ``export_onnx``); ``threads`` intra-op threads
-        (1 is fastest for this small model)."""
+        (1 is fastest for this small model); ``mirror``: the mirror test-time augmentation
+        (``OrientationNetwork.mirror``)."""
         import onnxruntime as ort
 
         path = require_file(path, "orientation network")
@@ -328,11 +336,11 @@ class OrientationNetwork:
         fps = float(meta["fps"]) if "fps" in meta else None
         step_session = None
         if isinstance(inp.shape[0], str):  # a named free batch dimension: fix it for step()
-            opts.add_free_dimension_override_by_name(inp.shape[0], 1)
+            opts.add_free_dimension_override_by_name(inp.shape[0], 2 if mirror else 1)
             step_session = ort.InferenceSession(str(path), opts,
                                                 providers=["CPUExecutionProvider"])
         return cls(session, int(meta.get("window", WINDOW)), fps, meta, int(inp.shape[2]),
-                   step_session)
+                   step_session, mirror)
 
     def reset(self) -> None:
         self._count = 0
@@ -374,8 +382,12 @@ class OrientationNetwork:
             raise InputError("OrientationNetwork.step",
                              f"R_world_root must be (3, 3), got {R_world_root.shape}")
         self.push(features_t)
-        y = self._step_session.run(None, {"x": self.window_features()[None]})[0][0]
-        return decode_output(y, R_world_root)
+        w = self.window_features()
+        if not self.mirror:
+            y = self._step_session.run(None, {"x": w[None]})[0][0]
+            return decode_output(y, R_world_root)
+        y = self._step_session.run(None, {"x": np.stack([w, mirror_features(w)])})[0]
+        return decode_output(0.5 * (y[0] + mirror_outputs(y[1])), R_world_root)
 
     def run(self, features: np.ndarray, R_world_root: np.ndarray, batch: int = 512) -> np.ndarray:
         """Offline over a whole sequence: features (T, 72), roots (T, 3, 3) -> (T, 4, 3, 3),
@@ -387,6 +399,12 @@ class OrientationNetwork:
             raise InputError("OrientationNetwork.run",
                              f"features must be (T, {self.n_features}), got {features.shape}")
         windows = features[window_indices(len(features), self.window)]
-        y = np.concatenate([self.predict_root(windows[i : i + batch])
-                            for i in range(0, len(windows), batch)])
+
+        def raw(w: np.ndarray) -> np.ndarray:
+            return np.concatenate([self.predict_root(w[i : i + batch])
+                                   for i in range(0, len(w), batch)])
+
+        y = raw(windows)
+        if self.mirror:
+            y = 0.5 * (y + mirror_outputs(raw(mirror_features(windows))))
         return decode_output(y, R_world_root)
