@@ -166,11 +166,15 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
                          SynthConfig(seconds=frames / 30, seed=0, imus=8, image_format="jpg"))
         cap = capture_io.load(out)
         frames_in = [frame_from_capture(cap, i) for i in range(cap.n_frames)]
-        for method in ("ours", "ours8", "hg3d"):
+        # ``ours`` also once with a single pass of the orientation network (no mirror
+        # test-time augmentation, docs/orient_net.md): its cost in the same run
+        for label, method, kw in (("ours", "ours", {}),
+                                  ("ours, one network pass", "ours", {"orient_mirror": False}),
+                                  ("ours8", "ours8", {}), ("hg3d", "hg3d", {})):
             if not default_detector_path(method).is_file():
-                notes.append(f"{method}: no shipped detector, skipped")
+                notes.append(f"{label}: no shipped detector, skipped")
                 continue
-            rec = Reconstructor(cap.rig, ReconstructorConfig(method=method), fps=cap.fps)
+            rec = Reconstructor(cap.rig, ReconstructorConfig(method=method, **kw), fps=cap.fps)
             rec.reset()
             per: dict[str, list[float]] = {s: [] for s in STAGES}
             total, rest = [], []
@@ -184,9 +188,9 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
                 rest.append(rec.report.latency_ms - tm["detector"])
             for s, v in per.items():
                 if v:
-                    rows[f"{method}: {s}"] = float(np.median(v))
-            rows[f"{method}: everything but the detector"] = float(np.median(rest))
-            rows[f"{method}: total per frame"] = float(np.median(total))
+                    rows[f"{label}: {s}"] = float(np.median(v))
+            rows[f"{label}: everything but the detector"] = float(np.median(rest))
+            rows[f"{label}: total per frame"] = float(np.median(total))
         try:
             from egovip.baselines.dip import reconstruct_dip
 
@@ -206,7 +210,12 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
         results[name] = {"ms": round(ms, 3)}
     fast = rows["detector network 'fast' (ORT, 2 threads, 1 stereo pair)"]
     paper = rows["detector network 'paper' (ORT, 2 threads, 1 stereo pair)"]
-    lines += ["", f"detector: 'paper' / 'fast' = {paper / fast:.1f}x", *notes]
+    lines += ["", f"detector: 'paper' / 'fast' = {paper / fast:.1f}x"]
+    one = rows.get("ours, one network pass: orient_net")
+    if one and "ours: orient_net" in rows:
+        lines.append(f"orientation network stage: mirror augmentation / one pass = "
+                     f"{rows['ours: orient_net'] / one:.2f}x")
+    lines += notes
     if json_out:
         Path(json_out).write_text(json.dumps(results, indent=2))
     return "\n".join(lines)
