@@ -148,7 +148,7 @@ class ReconstructorConfig:
     orient_mirror: bool = True
     """Mirror test-time augmentation of the orientation network (egovip addition,
     docs/orient_net.md): each window also goes in mirrored left to right and the output is the
-    mean of the two; an exactly left-right symmetric estimator for ~0.5 ms more a frame.
+    mean of the two; an exactly left-right symmetric estimator for 0.2-0.3 ms more a frame.
     Chosen on the validation captures (4.71 -> 4.66 cm); False: one pass, as the paper."""
     detector_threads: int = 2
     multiview: MultiViewConfig = field(default_factory=MultiViewConfig)
