@@ -429,3 +429,17 @@ def test_two_calibration_passes_equal_a_warm_start_from_the_first_pass(cap8, gt_
         _config("ours", calibration_passes=0)
     with pytest.raises(InputError, match="no IMU calibration to learn"):
         Reconstructor(cap8.rig, _config("hg3d", calibration_passes=2))
+    # The command line: the flags reach the saved configuration; hg3d and dip refuse.
+    from egovip.cli import main
+    from egovip.vision.detector import save_detections
+
+    det_path = tmp_path / "det.npz"
+    save_detections(det_path, gt_det)
+    out = tmp_path / "two.npz"
+    base = ["reconstruct", str(cap8.path), "--out", str(out), "--detections", str(det_path),
+            "--no-shape"]
+    assert main(base + ["--calibration-passes", "2", "--no-orient-mirror"]) == 0
+    cfg = load_result(out).config["reconstructor"]
+    assert cfg["calibration_passes"] == 2 and cfg["orient_mirror"] is False
+    for method in ("hg3d", "dip"):
+        assert main(base + ["--method", method, "--calibration-passes", "2"]) == 2

@@ -12,7 +12,10 @@ For each motion (a BVH/AMC file, a folder of them, or a built-in name) it synthe
   visibility class, the distribution of errors per method,
 
 and prints table 2. Re-running reuses finished captures, detections and results (delete a file
-to recompute it). ``ours`` and ``ours8`` share one detector pass per capture.
+to recompute it); a result whose saved configuration is not the one this run would use (a
+default changed since) is recomputed (``cached_result_is_current``). A retrained network
+under the same file name is not detected: delete the results then. ``ours`` and ``ours8``
+share one detector pass per capture.
 """
 
 from __future__ import annotations
