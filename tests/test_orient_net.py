@@ -310,6 +310,41 @@ def test_online_feature_builder_matches_batch(seq):
         fb.step(R_low[0], a_low[0], np.eye(4), d[0], seen[0])
 
 
+def test_visual_hold_keeps_the_last_seen_direction_for_hold_frames(seq):
+    """A bone seen at frame 0 and then lost keeps frame 0's world direction, in the current
+    root frame, for ``hold_frames`` frames, then gets the unseen code; a bone seen again takes
+    its new direction; hold 0 is the paper's features."""
+    R_low, a_low = od.lower_bone_inputs(seq.quat_wxyz, seq.acc_sensor, seq.R_W, seq.R_bone_sensor)
+    R_r = sk.root_rotation(seq.joints_world)
+    d = od.upper_bone_directions(seq.joints_world)
+    T, t0 = 6, 45  # mid-jump, where the limbs move every frame
+    R_low, a_low, R_r, d = R_low[t0:], a_low[t0:], R_r[t0:], d[t0:]
+    seen = np.zeros((T, 4), bool)
+    seen[0] = True
+    seen[4, 1] = True  # bone 1 comes back at frame 4
+    plain, held = od.OrientFeatureBuilder(seq.fps), od.OrientFeatureBuilder(seq.fps, hold_frames=2)
+    xs0 = np.stack([plain.step(R_low[t], a_low[t], R_r[t], d[t], seen[t]) for t in range(T)])
+    xs2 = np.stack([held.step(R_low[t], a_low[t], R_r[t], d[t], seen[t]) for t in range(T)])
+    vis0 = xs0[:, od.VIS_DIR].reshape(T, 4, 3)
+    vis2 = xs2[:, od.VIS_DIR].reshape(T, 4, 3)
+    unseen = od.UNSEEN_WEIGHT * od.UNSEEN_DIRECTION
+    np.testing.assert_allclose(vis0[1:4, 0], np.tile(unseen, (3, 1)))
+    for t in (1, 2):  # held: frame 0's world direction seen from frame t's root
+        np.testing.assert_allclose(vis2[t], d[0] @ R_r[t], atol=1e-9)
+    np.testing.assert_allclose(vis2[3], np.tile(unseen, (4, 1)))
+    np.testing.assert_allclose(vis2[4, 1], R_r[4].T @ d[4, 1], atol=1e-9)
+    np.testing.assert_allclose(vis2[5, 1], R_r[5].T @ d[4, 1], atol=1e-9)
+    np.testing.assert_allclose(vis2[4, 0], unseen)
+    assert np.abs(d[2] - d[0]).max() > 1e-3  # the motion moves: the held values are not the new
+    np.testing.assert_array_equal(np.delete(xs2, od.VIS_DIR, axis=1),
+                                  np.delete(xs0, od.VIS_DIR, axis=1))
+    held.reset()  # reset forgets the last seen directions
+    x = held.step(R_low[1], a_low[1], R_r[1], d[1], np.zeros(4, bool))
+    np.testing.assert_allclose(x[od.VIS_DIR].reshape(4, 3), np.tile(unseen, (4, 1)))
+    with pytest.raises(InputError, match="hold_frames"):
+        od.OrientFeatureBuilder(seq.fps, hold_frames=-1)
+
+
 def test_body_cues_known_values_invariance_and_online(seq):
     # Known values: the head moves 1 m/s along world x, the root faces +x (turned 90 deg about z).
     T = 4

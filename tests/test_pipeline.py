@@ -443,3 +443,21 @@ def test_two_calibration_passes_equal_a_warm_start_from_the_first_pass(cap8, gt_
     assert cfg["calibration_passes"] == 2 and cfg["orient_mirror"] is False
     for method in ("hg3d", "dip"):
         assert main(base + ["--method", method, "--calibration-passes", "2"]) == 2
+
+
+def test_visual_hold_reaches_the_network_when_the_detector_flickers(cap8, gt_det):
+    """``orient_hold_frames`` is the feature builder's hold; with elbows the detector loses for
+    single frames the held run's upper bones differ from the unheld run's."""
+    import copy
+
+    held = Reconstructor(cap8.rig, _config("ours"), fps=cap8.fps)
+    plain = Reconstructor(cap8.rig, _config("ours", orient_hold_frames=0), fps=cap8.fps)
+    assert held.features.hold_frames == ReconstructorConfig().orient_hold_frames == 2
+    assert plain.features.hold_frames == 0
+    flicker = copy.deepcopy(gt_det)
+    elbows = [sk.J["l_elbow"], sk.J["r_elbow"]]
+    flicker.visible[1::4, :, elbows] = False  # every 4th frame, both views
+    a = held.run(cap8, detections=flicker, progress=False)
+    b = plain.run(cap8, detections=flicker, progress=False)
+    upper_arms = [sk.LIMB_BONES.index("l_upper_arm"), sk.LIMB_BONES.index("r_upper_arm")]
+    assert np.abs(a.bone_rot[:, upper_arms] - b.bone_rot[:, upper_arms]).max() > 1e-3

@@ -150,6 +150,12 @@ class ReconstructorConfig:
     docs/orient_net.md): each window also goes in mirrored left to right and the output is the
     mean of the two; an exactly left-right symmetric estimator for 0.2-0.3 ms more a frame.
     Chosen on the validation captures (4.71 -> 4.66 cm); False: one pass, as the paper."""
+    orient_hold_frames: int = 2
+    """An upper bone seen and then lost by the detector keeps its last visual direction as
+    the orientation network's input for up to this many frames (egovip addition,
+    ``OrientFeatureBuilder.hold_frames``, docs/orient_net.md); chosen on the validation
+    captures (1 / 2 / 3 / 5 frames: 4.62 / 4.58 / 4.58 / 4.62 cm, outside the field of view
+    6.35 / 6.37 / 6.48 / 6.97; 0: 4.66 / 6.35). 0: the paper's features."""
     detector_threads: int = 2
     multiview: MultiViewConfig = field(default_factory=MultiViewConfig)
     imu_calib: ImuCalibConfig = field(default_factory=ImuCalibConfig)
@@ -474,7 +480,8 @@ class Reconstructor:
             raise InputError("orientation network", "takes body cues (head and hip heights), "
                              "which need the floor height FloorConfig.floor_z; without a floor "
                              "use a 72-feature network such as the shipped orient_net_paper.onnx")
-        self.features = OrientFeatureBuilder(self.fps, body_cues=body_cues)
+        self.features = OrientFeatureBuilder(self.fps, body_cues=body_cues,
+                                             hold_frames=cfg.orient_hold_frames)
         self.report: StepReport | None = None
         self.spine_oracle_m: float | None = None
         """A known spine length (m) for diagnostics (benchmarks/ablate_pipeline.py)."""

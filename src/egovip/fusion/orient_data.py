@@ -262,15 +262,26 @@ class OrientFeatureBuilder:
     """Online eq. 11-12: one 72-vector per frame, keeping the previous ``R^N`` for the angular
     velocity (0 on the first frame after ``reset()``, as in ``orient_features``). With
     ``body_cues`` the 5 body cues follow (77 values; ``step`` then needs ``p_world_head``,
-    ``head_drop_m`` and ``hip_ratio``)."""
+    ``head_drop_m`` and ``hip_ratio``).
 
-    def __init__(self, fps: float, body_cues: bool = False):
+    ``hold_frames`` (egovip addition, run time only; docs/orient_net.md): an upper bone that was
+    seen and is not seen now keeps its last seen world direction, as seen, for up to that many
+    frames (expressed in the current root frame), so a detector that loses an elbow for a
+    frame or two does not switch the network's visual skip off. 0: the paper's features."""
+
+    def __init__(self, fps: float, body_cues: bool = False, hold_frames: int = 0):
         if not fps > 0:
             raise InputError("OrientFeatureBuilder", f"fps must be positive, got {fps}")
+        if not isinstance(hold_frames, int) or hold_frames < 0:
+            raise InputError("OrientFeatureBuilder", "hold_frames must be a whole number >= 0, "
+                             f"got {hold_frames!r}")
         self.fps = float(fps)
         self.body_cues = bool(body_cues)
+        self.hold_frames = hold_frames
         self._R_N_prev: np.ndarray | None = None
         self._p_head_prev: np.ndarray | None = None
+        self._d_last = np.zeros((4, 3))
+        self._age = np.full(4, np.iinfo(np.int64).max // 2)
 
     @property
     def n_features(self) -> int:
@@ -279,6 +290,18 @@ class OrientFeatureBuilder:
     def reset(self) -> None:
         self._R_N_prev = None
         self._p_head_prev = None
+        self._d_last = np.zeros((4, 3))
+        self._age = np.full(4, np.iinfo(np.int64).max // 2)  # frames since last seen
+
+    def _hold(self, d_world_upper: np.ndarray, seen_upper: np.ndarray):
+        """The visual directions and seen flags after the hold (``hold_frames``)."""
+        seen = np.asarray(seen_upper, dtype=bool)
+        d = np.array(d_world_upper, dtype=float)
+        self._age = np.where(seen, 0, self._age + 1)
+        self._d_last[seen] = d[seen]
+        held = ~seen & (self._age <= self.hold_frames)
+        d[held] = self._d_last[held]
+        return d, seen | held
 
     def step(
         self,
@@ -301,6 +324,8 @@ class OrientFeatureBuilder:
             if np.shape(a) != shape:
                 raise InputError("OrientFeatureBuilder.step",
                                  f"{name} must be {shape}, got {np.shape(a)}")
+        if self.hold_frames:
+            d_world_upper, seen_upper = self._hold(d_world_upper, seen_upper)
         x = orient_features(np.asarray(R_world_lower)[None], np.asarray(a_world_lower)[None],
                             np.asarray(R_world_root)[None], np.asarray(d_world_upper)[None],
                             np.asarray(seen_upper)[None], self.fps, self._R_N_prev)
