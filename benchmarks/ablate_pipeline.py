@@ -20,8 +20,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``no-depth-scale``: the detections' wearer-scale factors undone (``depth_factor``).
 * ``no-hip-rescale``: no hip move toward the stature cue's spine (``hip_rescale_gain`` 0).
 * ``infer``: elbows / knees placed from a seen wrist / ankle (``infer_hidden_middle``).
-* ``no-mirror``: one pass of the orientation network, without its mirror test-time
-  augmentation (``ReconstructorConfig.orient_mirror``).
+* ``mirror``: the orientation network also on the mirrored window, the mean of both (its
+  test-time augmentation, ``ReconstructorConfig.orient_mirror``).
 * ``no-hold``: the orientation network's visual input not held over detector drop-outs
   (``ReconstructorConfig.orient_hold_frames`` 0).
 * ``two-pass``: the offline two-pass calibration (``ReconstructorConfig.calibration_passes``
@@ -86,7 +86,7 @@ def without_depth_scale(det, rig):
     return det
 
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
-         "infer", "no-mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
+         "infer", "mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
          "oracle-thighs", "oracle-spine"}
 
 
@@ -172,7 +172,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
     cfg = ReconstructorConfig(
         method=method, fit_shape=False, pose_params=False, orient_net=orient_net,
-        infer_hidden_middle="infer" in parts, orient_mirror="no-mirror" not in parts,
+        infer_hidden_middle="infer" in parts, orient_mirror="mirror" in parts,
         calibration_passes=2 if "two-pass" in parts else 1,
         orient_hold_frames=0 if "no-hold" in parts else ReconstructorConfig.orient_hold_frames,
         multiview=MultiViewConfig(length_prior="no-prior" not in parts,

@@ -122,8 +122,8 @@ def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_pat
     for part in ("oracle-arms", "oracle-thighs"):
         half = ab.run_variant(compared, part, "ours", "det_fast")["orientation_deg"]["total"]
         assert oracle["orientation_deg"]["total"] < half < base["orientation_deg"]["total"], part
-    # one pass of the network (no mirror augmentation) is another estimate
-    assert ab.run_variant(compared, "no-mirror", "ours", "det_fast") != base
+    # the network's mirror pass gives another estimate
+    assert ab.run_variant(compared, "mirror", "ours", "det_fast") != base
     with pytest.raises(SystemExit, match="orientation network not found"):
         ab.main([str(compared), "--orient-net", str(tmp_path / "missing.onnx")])
     with pytest.raises(SystemExit, match="unknown variant"):

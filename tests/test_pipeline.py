@@ -438,9 +438,9 @@ def test_two_calibration_passes_equal_a_warm_start_from_the_first_pass(cap8, gt_
     out = tmp_path / "two.npz"
     base = ["reconstruct", str(cap8.path), "--out", str(out), "--detections", str(det_path),
             "--no-shape"]
-    assert main(base + ["--calibration-passes", "2", "--no-orient-mirror"]) == 0
+    assert main(base + ["--calibration-passes", "2", "--orient-mirror"]) == 0
     cfg = load_result(out).config["reconstructor"]
-    assert cfg["calibration_passes"] == 2 and cfg["orient_mirror"] is False
+    assert cfg["calibration_passes"] == 2 and cfg["orient_mirror"] is True
     for method in ("hg3d", "dip"):
         assert main(base + ["--method", method, "--calibration-passes", "2"]) == 2
 

@@ -166,10 +166,10 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
                          SynthConfig(seconds=frames / 30, seed=0, imus=8, image_format="jpg"))
         cap = capture_io.load(out)
         frames_in = [frame_from_capture(cap, i) for i in range(cap.n_frames)]
-        # ``ours`` also once with a single pass of the orientation network (no mirror
-        # test-time augmentation, docs/orient_net.md): its cost in the same run
+        # ``ours`` also once with the orientation network's mirror pass (its test-time
+        # augmentation, docs/orient_net.md): its cost in the same run
         for label, method, kw in (("ours", "ours", {}),
-                                  ("ours, one network pass", "ours", {"orient_mirror": False}),
+                                  ("ours, mirror pass", "ours", {"orient_mirror": True}),
                                   ("ours8", "ours8", {}), ("hg3d", "hg3d", {})):
             if not default_detector_path(method).is_file():
                 notes.append(f"{label}: no shipped detector, skipped")
@@ -211,10 +211,10 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
     fast = rows["detector network 'fast' (ORT, 2 threads, 1 stereo pair)"]
     paper = rows["detector network 'paper' (ORT, 2 threads, 1 stereo pair)"]
     lines += ["", f"detector: 'paper' / 'fast' = {paper / fast:.1f}x"]
-    one = rows.get("ours, one network pass: orient_net")
-    if one and "ours: orient_net" in rows:
-        lines.append(f"orientation network stage: mirror augmentation / one pass = "
-                     f"{rows['ours: orient_net'] / one:.2f}x")
+    mirror = rows.get("ours, mirror pass: orient_net")
+    if mirror and rows.get("ours: orient_net"):
+        lines.append(f"orientation network stage: mirror pass / one pass = "
+                     f"{mirror / rows['ours: orient_net']:.2f}x")
     lines += notes
     if json_out:
         Path(json_out).write_text(json.dumps(results, indent=2))

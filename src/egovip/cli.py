@@ -299,7 +299,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         else:
             cfg = ReconstructorConfig(method=args.method, detector=args.detector,
                                       orient_net=args.orient_net, detector_threads=args.threads,
-                                      orient_mirror=not args.no_orient_mirror,
+                                      orient_mirror=args.orient_mirror,
                                       calibration_passes=args.calibration_passes,
                                       fit_shape=not args.no_shape, pose_params=not args.no_shape,
                                       calibration=args.calibration_in)
@@ -679,9 +679,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="default: the method's shipped detector")
     rc.add_argument("--orient-net", default=None, metavar="MODEL.onnx",
                     help="default: the shipped orientation network")
-    rc.add_argument("--no-orient-mirror", action="store_true",
-                    help="one pass of the orientation network, without the mirrored window "
-                         "(docs/orient_net.md)")
+    rc.add_argument("--orient-mirror", action="store_true",
+                    help="also run the orientation network on the mirrored window and average "
+                         "(0.2-0.9 ms more a frame; docs/orient_net.md)")
     rc.add_argument("--dip-model", default=None, metavar="MODEL.onnx", help="default: shipped")
     rc.add_argument("--detections", default=None, metavar="DET.npz",
                     help="use these detections (egovip detect) instead of running the detector")

@@ -145,11 +145,12 @@ class ReconstructorConfig:
     """Detector ONNX file; None: the method's shipped one (``default_detector_path``)."""
     orient_net: str | None = None
     """Orientation network ONNX file; None: the shipped ``orient_net.onnx``."""
-    orient_mirror: bool = True
-    """Mirror test-time augmentation of the orientation network (egovip addition,
+    orient_mirror: bool = False
+    """Mirror test-time augmentation of the orientation network (egovip option,
     docs/orient_net.md): each window also goes in mirrored left to right and the output is the
-    mean of the two; an exactly left-right symmetric estimator for 0.2-0.3 ms more a frame.
-    Chosen on the validation captures (4.71 -> 4.66 cm); False: one pass, as the paper."""
+    mean of the two, an exactly left-right symmetric estimator. Off by default: it gains
+    0.06 cm on the validation captures (4.64 -> 4.58) for 0.2-0.9 ms more a frame, which can
+    take the stages after the detector over the 5 ms budget on a busy machine."""
     orient_hold_frames: int = 2
     """An upper bone seen and then lost by the detector keeps its last visual direction as
     the orientation network's input for up to this many frames (egovip addition,
