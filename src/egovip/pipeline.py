@@ -155,8 +155,9 @@ class ReconstructorConfig:
     """An upper bone seen and then lost by the detector keeps its last visual direction as
     the orientation network's input for up to this many frames (egovip addition,
     ``OrientFeatureBuilder.hold_frames``, docs/orient_net.md); chosen on the validation
-    captures (1 / 2 / 3 / 5 frames: 4.62 / 4.58 / 4.58 / 4.62 cm, outside the field of view
-    6.35 / 6.37 / 6.48 / 6.97; 0: 4.66 / 6.35). 0: the paper's features."""
+    captures (with the mirror pass, 1 / 2 / 3 / 5 frames: 4.62 / 4.58 / 4.58 / 4.62 cm,
+    outside the field of view 6.35 / 6.37 / 6.48 / 6.97; 0: 4.66 / 6.35; without the mirror
+    pass 2 frames give 4.71 -> 4.64). 0: the paper's features."""
     detector_threads: int = 2
     multiview: MultiViewConfig = field(default_factory=MultiViewConfig)
     imu_calib: ImuCalibConfig = field(default_factory=ImuCalibConfig)
