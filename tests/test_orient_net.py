@@ -338,6 +338,11 @@ def test_visual_hold_keeps_the_last_seen_direction_for_hold_frames(seq):
     assert np.abs(d[2] - d[0]).max() > 1e-3  # the motion moves: the held values are not the new
     np.testing.assert_array_equal(np.delete(xs2, od.VIS_DIR, axis=1),
                                   np.delete(xs0, od.VIS_DIR, axis=1))
+    # the batch form (training) is the same
+    d_b, seen_b = od.hold_visual(d[:T], seen, 2)
+    xs_b = od.orient_features(R_low[:T], a_low[:T], R_r[:T], d_b, seen_b, seq.fps,
+                              None)
+    np.testing.assert_allclose(xs_b[1:, od.VIS_DIR], xs2[1:, od.VIS_DIR], atol=1e-9)
     held.reset()  # reset forgets the last seen directions
     x = held.step(R_low[1], a_low[1], R_r[1], d[1], np.zeros(4, bool))
     np.testing.assert_allclose(x[od.VIS_DIR].reshape(4, 3), np.tile(unseen, (4, 1)))

@@ -258,6 +258,26 @@ def decode_output(y: np.ndarray, R_world_root: np.ndarray | None = None) -> np.n
     return np.asarray(R_world_root)[..., None, :, :] @ R_N
 
 
+def hold_visual(d_world_upper: np.ndarray, seen_upper: np.ndarray,
+                hold_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The visual hold over a sequence: (T, 4, 3) world directions and (T, 4) seen flags ->
+    the same with every bone that was seen and is not seen now given its last seen direction,
+    marked seen, for up to ``hold_frames`` frames (what ``OrientFeatureBuilder`` does online;
+    tested equal)."""
+    d = np.array(d_world_upper, dtype=float)
+    seen = np.asarray(seen_upper, dtype=bool)
+    out_seen = seen.copy()
+    last = np.zeros((4, 3))
+    age = np.full(4, np.iinfo(np.int64).max // 2)
+    for t in range(len(d)):
+        age = np.where(seen[t], 0, age + 1)
+        last[seen[t]] = d[t, seen[t]]
+        held = ~seen[t] & (age <= hold_frames)
+        d[t, held] = last[held]
+        out_seen[t] |= held
+    return d, out_seen
+
+
 class OrientFeatureBuilder:
     """Online eq. 11-12: one 72-vector per frame, keeping the previous ``R^N`` for the angular
     velocity (0 on the first frame after ``reset()``, as in ``orient_features``). With
@@ -522,6 +542,10 @@ class OrientAugmentConfig:
     """Time warp (egovip addition): per sequence pass the motion is replayed at a speed factor
     drawn uniformly from this range (``time_warp``: poses resampled, accelerations scaled by
     the speed squared). (1, 1): off."""
+    hold_frames: int = 0
+    """The run-time visual hold (``OrientFeatureBuilder.hold_frames``) applied to the training
+    inputs after the drop-outs (``hold_visual``), so the network learns from what the
+    Reconstructor feeds it. 0: off (the networks shipped before session 11)."""
 
     def __post_init__(self) -> None:
         lo, hi = self.speed_range
@@ -697,6 +721,8 @@ def sequence_features(
         src = np.maximum(np.arange(T) - lag, 0)
         d_N, seen = d_N[src], seen[src]
     d_world = np.einsum("tij,tsj->tsi", R_root, d_N)
+    if aug.hold_frames > 0:
+        d_world, seen = hold_visual(d_world, seen, aug.hold_frames)
 
     x = orient_features(R_lower, a_lower, R_root, d_world, seen, fps)
     if body_cues:
