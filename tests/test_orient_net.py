@@ -510,6 +510,17 @@ def test_mirror_augmented_network_is_exactly_left_right_symmetric(tmp_path, seq)
     w = f0.x[od.window_indices(seq.n_frames)]
     mean = 0.5 * (plain.predict_root(w) + od.mirror_outputs(plain.predict_root(od.mirror_features(w))))
     np.testing.assert_allclose(R_run, od.decode_output(mean, f0.R_world_root), atol=1e-6)
+    # A file with a fixed batch of 1 cannot take the mirrored window: a one-line error.
+    import onnx
+
+    proto = onnx.load(str(path))
+    dim = proto.graph.input[0].type.tensor_type.shape.dim[0]
+    dim.ClearField("dim_param")
+    dim.dim_value = 1
+    onnx.save(proto, str(tmp_path / "fixed.onnx"))
+    assert not OrientationNetwork.from_file(tmp_path / "fixed.onnx").mirror
+    with pytest.raises(InputError, match="fixed batch of 1"):
+        OrientationNetwork.from_file(tmp_path / "fixed.onnx", mirror=True)
 
 
 def test_body_cue_network_onnx(tmp_path, seq):

@@ -427,6 +427,8 @@ def test_two_calibration_passes_equal_a_warm_start_from_the_first_pass(cap8, gt_
     assert err_two < 0.5 * err_cold, (err_two, err_cold)
     with pytest.raises(InputError, match="calibration-passes"):
         _config("ours", calibration_passes=0)
+    with pytest.raises(InputError, match="orient_hold_frames"):
+        _config("ours", orient_hold_frames=-1)
     with pytest.raises(InputError, match="no IMU calibration to learn"):
         Reconstructor(cap8.rig, _config("hg3d", calibration_passes=2))
     # The command line: the flags reach the saved configuration; hg3d and dip refuse.

@@ -191,6 +191,9 @@ class ReconstructorConfig:
         if self.method not in METHODS:
             raise InputError("--method", f"unknown method {self.method!r}; Reconstructor "
                              f"methods: {', '.join(METHODS)} (dip: egovip.baselines.dip)")
+        if not isinstance(self.orient_hold_frames, int) or self.orient_hold_frames < 0:
+            raise InputError("ReconstructorConfig.orient_hold_frames", "must be a whole number "
+                             f"of at least 0, got {self.orient_hold_frames!r}")
         if not isinstance(self.calibration_passes, int) or self.calibration_passes < 1:
             raise InputError("--calibration-passes", "must be a whole number of at least 1, "
                              f"got {self.calibration_passes!r}")

@@ -265,17 +265,27 @@ def hold_visual(d_world_upper: np.ndarray, seen_upper: np.ndarray,
     marked seen, for up to ``hold_frames`` frames (what ``OrientFeatureBuilder`` does online;
     tested equal)."""
     d = np.array(d_world_upper, dtype=float)
-    seen = np.asarray(seen_upper, dtype=bool)
-    out_seen = seen.copy()
-    last = np.zeros((4, 3))
-    age = np.full(4, np.iinfo(np.int64).max // 2)
+    seen = np.array(seen_upper, dtype=bool)
+    last, age = np.zeros((4, 3)), np.full(4, _NEVER_SEEN)
     for t in range(len(d)):
-        age = np.where(seen[t], 0, age + 1)
-        last[seen[t]] = d[t, seen[t]]
-        held = ~seen[t] & (age <= hold_frames)
-        d[t, held] = last[held]
-        out_seen[t] |= held
-    return d, out_seen
+        d[t], seen[t], age = _hold_step(d[t], seen[t], last, age, hold_frames)
+    return d, seen
+
+
+#: ``age`` of a bone not seen since the last reset (frames).
+_NEVER_SEEN = np.iinfo(np.int64).max // 2
+
+
+def _hold_step(d: np.ndarray, seen: np.ndarray, last: np.ndarray, age: np.ndarray,
+               hold_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One frame of the visual hold: (4, 3) directions, (4,) seen; ``last`` (4, 3), the last
+    seen directions, is updated in place; returns the held directions, the seen flags and the
+    new ages (frames since each bone was last seen)."""
+    age = np.where(seen, 0, age + 1)
+    last[seen] = d[seen]
+    held = ~seen & (age <= hold_frames)
+    d = np.where(held[:, None], last, d)
+    return d, seen | held, age
 
 
 class OrientFeatureBuilder:
@@ -301,7 +311,7 @@ class OrientFeatureBuilder:
         self._R_N_prev: np.ndarray | None = None
         self._p_head_prev: np.ndarray | None = None
         self._d_last = np.zeros((4, 3))
-        self._age = np.full(4, np.iinfo(np.int64).max // 2)
+        self._age = np.full(4, _NEVER_SEEN)
 
     @property
     def n_features(self) -> int:
@@ -311,17 +321,7 @@ class OrientFeatureBuilder:
         self._R_N_prev = None
         self._p_head_prev = None
         self._d_last = np.zeros((4, 3))
-        self._age = np.full(4, np.iinfo(np.int64).max // 2)  # frames since last seen
-
-    def _hold(self, d_world_upper: np.ndarray, seen_upper: np.ndarray):
-        """The visual directions and seen flags after the hold (``hold_frames``)."""
-        seen = np.asarray(seen_upper, dtype=bool)
-        d = np.array(d_world_upper, dtype=float)
-        self._age = np.where(seen, 0, self._age + 1)
-        self._d_last[seen] = d[seen]
-        held = ~seen & (self._age <= self.hold_frames)
-        d[held] = self._d_last[held]
-        return d, seen | held
+        self._age = np.full(4, _NEVER_SEEN)  # frames since each bone was last seen
 
     def step(
         self,
@@ -345,7 +345,9 @@ class OrientFeatureBuilder:
                 raise InputError("OrientFeatureBuilder.step",
                                  f"{name} must be {shape}, got {np.shape(a)}")
         if self.hold_frames:
-            d_world_upper, seen_upper = self._hold(d_world_upper, seen_upper)
+            d_world_upper, seen_upper, self._age = _hold_step(
+                np.asarray(d_world_upper, float), np.asarray(seen_upper, bool), self._d_last,
+                self._age, self.hold_frames)
         x = orient_features(np.asarray(R_world_lower)[None], np.asarray(a_world_lower)[None],
                             np.asarray(R_world_root)[None], np.asarray(d_world_upper)[None],
                             np.asarray(seen_upper)[None], self.fps, self._R_N_prev)

@@ -335,6 +335,9 @@ class OrientationNetwork:
                                    f"{N_FEATURES + N_BODY_CUES}), got {inp.name} {inp.shape}")
         fps = float(meta["fps"]) if "fps" in meta else None
         step_session = None
+        if mirror and not isinstance(inp.shape[0], str) and inp.shape[0] != 2:
+            raise InputError(path, f"has a fixed batch of {inp.shape[0]}: the mirror pass needs a "
+                                   "free batch dimension (files of export_onnx have one)")
         if isinstance(inp.shape[0], str):  # a named free batch dimension: fix it for step()
             opts.add_free_dimension_override_by_name(inp.shape[0], 2 if mirror else 1)
             step_session = ort.InferenceSession(str(path), opts,
