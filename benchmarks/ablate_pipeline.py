@@ -44,6 +44,7 @@ one (``ReconstructorConfig.orient_net``): does a newly trained network help end 
 
     .venv/bin/python benchmarks/ablate_pipeline.py build/compare_val --variants base \
         --orient-net build/orient_ens/orient_net.onnx
+``--skip-clips kick,punch`` leaves captures out (the comparison clips' Bandai-only figure).
 ``--gt-joints arms`` (or ``torso``, ``legs``, ``hips``, ``elbows``, ``wrists``, ``knees``,
 ``ankles``, joint names, comma separated) replaces only those joints' network detections by
 the ground-truth detector's: which joints' detection errors cost the most.
@@ -165,7 +166,8 @@ def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
 
 
 def run_variant(folder: Path, variant: str, method: str, detections: str,
-                gt_joints: str = "", orient_net: str | None = None) -> dict:
+                gt_joints: str = "", orient_net: str | None = None,
+                skip_clips: tuple[str, ...] = ()) -> dict:
     parts = set(variant.split("+"))
     unknown = parts - KNOWN
     if unknown:
@@ -184,6 +186,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         stature=StatureConfig(enabled="no-stature" not in parts))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):
+        if clip.name in skip_clips:
+            continue
         cap = capture_io.load(clip)
         gt = cap.groundtruth
         if detections == "gt":
@@ -226,8 +230,19 @@ def main(argv: list[str] | None = None) -> int:
                     "(torso, arms, legs, hips, elbows, wrists, knees, ankles or joint names)")
     ap.add_argument("--orient-net", default=None, metavar="MODEL.onnx",
                     help="run ours with this orientation network instead of the shipped one")
+    ap.add_argument("--skip-clips", default="", metavar="CLIPS",
+                    help="leave these captures out (comma separated), e.g. kick,punch for the "
+                    "Bandai clips alone")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
+    skip = tuple(filter(None, args.skip_clips.split(",")))
+    clips = {c.name for c in (args.compare_dir / "captures").iterdir()} \
+        if (args.compare_dir / "captures").is_dir() else set()
+    if not clips:
+        raise SystemExit(f"{args.compare_dir}: no captures/ folder of an egovip compare run")
+    if set(skip) - clips:
+        raise SystemExit(f"--skip-clips: no capture named {sorted(set(skip) - clips)} in "
+                         f"{args.compare_dir}")
     if args.orient_net is not None and not Path(args.orient_net).is_file():
         raise SystemExit(f"{args.orient_net}: orientation network not found")
     if args.detections.endswith(".onnx"):
@@ -243,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                      "|---|---|---|\n")
     for v in args.variants.split(","):
         r = run_variant(args.compare_dir, v, args.method, args.detections, args.gt_joints,
-                        args.orient_net)
+                        args.orient_net, skip)
         out[v] = r
         p, o = r["position_cm"], r["orientation_deg"]
         sys.stdout.write(f"| {v} | {' / '.join(f'{p[c]:.2f}' for c in p)} | "

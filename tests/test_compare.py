@@ -126,5 +126,11 @@ def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_pat
     assert ab.run_variant(compared, "mirror", "ours", "det_fast") != base
     with pytest.raises(SystemExit, match="orientation network not found"):
         ab.main([str(compared), "--orient-net", str(tmp_path / "missing.onnx")])
+    # one clip left out: that clip's own figure from compare's report
+    wave = json.loads((compared / "report.json").read_text())["per_clip_position_cm"]["wave"]["ours"]
+    only = ab.run_variant(compared, "base", "ours", "det_fast", skip_clips=("kick",))
+    assert only["position_cm"]["total"] == pytest.approx(wave["mean"], abs=0.011)
+    with pytest.raises(SystemExit, match="no capture named"):
+        ab.main([str(compared), "--skip-clips", "nope"])
     with pytest.raises(SystemExit, match="unknown variant"):
         ab.run_variant(compared, "base+magic", "ours", "det_fast")
