@@ -94,3 +94,34 @@ def test_a_folder_built_with_another_seed_is_refused(small_set, tmp_path):
 def test_unknown_motion_source_is_named(tmp_path):
     with pytest.raises(InputError, match="no_such_clip"):
         build_dataset(["no_such_clip"], tmp_path / "x", DatasetConfig())
+
+
+def test_first_body_builds_exactly_the_second_body_of_a_two_body_set(tmp_path):
+    """``first_body=1`` adds bodies to a set without re-rendering the ones it has: its job is
+    the same sequence as body 1 of a two-body build (same name, seed and bytes)."""
+    base = DatasetConfig(seconds=0.3, workers=1, image_stride=0, imus=4, mirror=False)
+    two = build_dataset(["walk"], tmp_path / "two", DatasetConfig(**{**base.__dict__, "bodies_per_clip": 2}))
+    one = build_dataset(["walk"], tmp_path / "b1", DatasetConfig(**{**base.__dict__, "first_body": 1}))
+    assert two["jobs"] == 2 and one["jobs"] == 1
+    split = split_of("walk")
+    a = np.load(tmp_path / "two" / "sequences" / split / "walk__b1.npz")
+    b = np.load(tmp_path / "b1" / "sequences" / split / "walk__b1.npz")
+    assert all(np.array_equal(a[k], b[k]) for k in a.files)
+    c = np.load(tmp_path / "two" / "sequences" / split / "walk__b0.npz")
+    assert not np.allclose(c["gt_joints"], b["gt_joints"])  # another body
+    assert not (tmp_path / "b1" / "sequences" / split / "walk__b0.npz").exists()
+
+
+def test_splits_filter_builds_only_those_clips_and_bad_values_are_refused(tmp_path):
+    clips = ["walk", "squat", "wave", "march", "kick", "punch", "idle", "lunge"]
+    splits = {c: split_of(c) for c in clips}
+    keep = next(s for s in ("train", "val", "test") if s in splits.values())
+    cfg = DatasetConfig(seconds=0.2, workers=1, image_stride=0, imus=4, mirror=False, splits=(keep,))
+    summary = build_dataset(clips, tmp_path / "s", cfg)
+    built = {p.stem for p in (tmp_path / "s" / "done").glob("*.json")}
+    assert built == {f"{c}__b0" for c in clips if splits[c] == keep}
+    assert summary["jobs"] == sum(s == keep for s in splits.values())
+    with pytest.raises(InputError, match="splits"):
+        build_dataset(["walk"], tmp_path / "x", DatasetConfig(splits=("training",)))
+    with pytest.raises(InputError, match="first_body"):
+        build_dataset(["walk"], tmp_path / "x", DatasetConfig(first_body=-1))

@@ -8,6 +8,7 @@ the whole file takes seconds on a CPU.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -42,7 +43,7 @@ from egovip.vision.detector import (
     save_detections,
 )
 from egovip.vision.evaluate import evaluate_detections, evaluate_on_split
-from egovip.vision.export import ExportModel, export_onnx, quantize_int8
+from egovip.vision.export import ExportModel, data_license, export_onnx, quantize_int8
 from egovip.vision.losses import LossConfig, detector_loss, js_divergence
 from egovip.vision.network import PRESETS, DetectorConfig, StackedHourglass3D, StageOutput
 from egovip.vision.train import TrainConfig, load_checkpoint, model_from_checkpoint, train_detector
@@ -486,6 +487,40 @@ def test_bad_input_raises(trained, tmp_path):
         DetectorDataset(tmp_path / "nothing", "train", 64)
     with pytest.raises(InputError):
         TrainConfig(data="x", out="y", variant="best")
+
+
+def test_several_dataset_folders_train_as_one_and_the_card_names_them_all(dataset, tmp_path):
+    """``--data A B``: the splits are joined in order, a folder with another camera is refused,
+    and the run's export card gives both folders in its command and the strictest licence."""
+    extra = make_dataset(tmp_path / "extra", n_train=8, n_val=4, seed=3)
+    a = DetectorDataset(dataset, "train", 64)
+    b = DetectorDataset(extra, "train", 64)
+    both = DetectorDataset([dataset, extra], "train", 64)
+    assert len(both) == len(a) + len(b) == 24
+    assert np.array_equal(both.labels["px"][len(a):], b.labels["px"])
+    assert np.array_equal(both[len(a) + 3]["image"].numpy(), b[3]["image"].numpy())
+    assert np.array_equal(both.labels["frame"], np.concatenate([a.labels["frame"], b.labels["frame"]]))
+    other = make_dataset(tmp_path / "other", n_train=2, n_val=1, seed=4)
+    meta = json.loads((other / "dataset.json").read_text())
+    meta["rig"]["cameras"][0]["intrinsics"]["fx"] *= 1.1
+    (other / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="camera differs"):
+        DetectorDataset([dataset, other], "train", 64)
+    cfg = dataclasses.replace(tiny_config(dataset, tmp_path / "run", epochs=1),
+                              data=[str(dataset), str(extra)])
+    run = train_detector(cfg)
+    assert run.steps == 3  # 24 images, batch 8
+    export_onnx(run.last_checkpoint, tmp_path / "two.onnx")
+    card = json.loads((tmp_path / "two.json").read_text())
+    assert card["training"]["data"] == [str(dataset), str(extra)]
+    md = (tmp_path / "two.md").read_text()
+    assert f"--data {dataset} {extra} " in md and f"`{dataset} {extra}`" in md
+    # the licence: one Bandai-sourced folder makes the whole set non-commercial
+    meta = json.loads((extra / "dataset.json").read_text())
+    meta["clips"] = {"walk": {"source": "/data/bandai_bvh/walk.bvh", "split": "train"}}
+    (extra / "dataset.json").write_text(json.dumps(meta))
+    assert data_license([str(dataset), str(extra)]).startswith("CC BY-NC")
+    assert data_license(str(dataset)).startswith("built-in")
 
 
 # -- back-projection, the ground-truth twin, scoring ----------------------------------------

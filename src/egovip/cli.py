@@ -90,8 +90,9 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
     cfg = DatasetConfig(
         seconds=args.seconds, seed=args.seed, workers=args.workers, imus=args.imus,
-        bodies_per_clip=args.bodies, image_stride=args.image_stride,
-        test_fraction=args.test_fraction, val_fraction=args.val_fraction,
+        bodies_per_clip=args.bodies, first_body=args.first_body, image_stride=args.image_stride,
+        splits=tuple(args.splits.split(",")), test_fraction=args.test_fraction,
+        val_fraction=args.val_fraction,
         max_clips=args.max_clips,
     )
     summary = build_dataset(args.motions, Path(args.out), cfg)
@@ -122,8 +123,9 @@ def _cmd_train_detector(args: argparse.Namespace) -> int:
     from egovip.vision.train import TrainConfig, train_detector
 
     cfg = TrainConfig(
-        data=args.data, out=args.out, preset=args.preset, variant=args.variant,
-        input_size=args.input_size, epochs=args.epochs, max_minutes=args.max_minutes,
+        data=args.data[0] if len(args.data) == 1 else list(args.data), out=args.out,
+        preset=args.preset, variant=args.variant, input_size=args.input_size, epochs=args.epochs,
+        max_minutes=args.max_minutes,
         max_steps=args.max_steps, batch=args.batch, lr=args.lr, seed=args.seed,
         leg_oversample=args.leg_oversample, precision=args.precision,
         threads=args.threads, workers=args.workers, device=args.device,
@@ -468,6 +470,11 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--workers", type=int, default=2)
     ds.add_argument("--imus", type=int, choices=[4, 8], default=8)
     ds.add_argument("--bodies", type=int, default=1, help="random bodies per clip")
+    ds.add_argument("--first-body", type=int, default=0, metavar="N",
+                    help="index of the first body: 1 makes the second body of a --bodies 2 set "
+                         "(more bodies for a training set without re-rendering its own)")
+    ds.add_argument("--splits", default="train,val,test",
+                    help="build only these splits' clips (comma separated)")
     ds.add_argument("--image-stride", type=int, default=3,
                     help="keep every N-th frame's images for the detector set")
     ds.add_argument("--test-fraction", type=float, default=0.15)
@@ -590,7 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
     tds.set_defaults(func=_cmd_train_depth_scale)
 
     td = trsub.add_parser("detector", help="train the joint detector (paper 4.2)")
-    td.add_argument("--data", required=True, metavar="DIR", help="a folder from egovip dataset")
+    td.add_argument("--data", required=True, nargs="+", metavar="DIR",
+                    help="a folder from egovip dataset, or several (their splits joined; e.g. a "
+                         "set and its extra bodies from egovip dataset --first-body)")
     td.add_argument("--out", required=True, metavar="DIR", help="run folder (checkpoints, logs)")
     td.add_argument("--preset", choices=["fast", "paper"], default="fast")
     td.add_argument("--variant", choices=["ours", "hg3d"], default="ours")

@@ -55,6 +55,13 @@ class DatasetConfig:
     """IMU sites simulated per sequence (8 keeps the data usable for ours and ours8)."""
     bodies_per_clip: int = 1
     """Random bodies each clip is synthesised on."""
+    first_body: int = 0
+    """Index of the first body (``b{first_body}`` .. ``b{first_body + bodies_per_clip - 1}``). A
+    body is a function of the seed and its job name only, so ``first_body=1`` builds exactly the
+    second body of a ``bodies_per_clip=2`` set: more bodies for a training set without rendering
+    the ones it has (``egovip train detector --data A B`` trains on both)."""
+    splits: tuple[str, ...] = SPLITS
+    """Build only the clips of these splits (a clip's split does not depend on this)."""
     mirror: bool = True
     """Also synthesise each clip mirrored left to right (paper 3.2)."""
     image_stride: int = 3
@@ -115,7 +122,9 @@ def _jobs(sources: list[str], cfg: DatasetConfig) -> list[dict]:
     for src in sources:
         clip = clip_name(src)
         split = split_of(clip, cfg.seed, cfg.test_fraction, cfg.val_fraction)
-        for b in range(cfg.bodies_per_clip):
+        if split not in cfg.splits:
+            continue
+        for b in range(cfg.first_body, cfg.first_body + cfg.bodies_per_clip):
             for mirrored in (False, True) if cfg.mirror else (False,):
                 name = f"{clip}__b{b}" + ("__m" if mirrored else "")
                 jobs.append(dict(job=name, clip=clip, source=src, split=split, body=b,
@@ -182,6 +191,14 @@ def build_dataset(sources: list[str], out: Path, cfg: DatasetConfig) -> dict:
     """Build (or resume) a training set; returns a summary (jobs, frames, images per split)."""
     from tqdm import tqdm
 
+    if cfg.first_body < 0:
+        raise InputError("first_body", f"must be >= 0, got {cfg.first_body}")
+    if cfg.bodies_per_clip < 1:
+        raise InputError("bodies_per_clip", f"must be >= 1, got {cfg.bodies_per_clip}")
+    unknown = sorted(set(cfg.splits) - set(SPLITS))
+    if unknown or not cfg.splits:
+        raise InputError("splits", f"must be some of {', '.join(SPLITS)}, "
+                         f"got {', '.join(cfg.splits) or 'none'}")
     sources = resolve_motion_sources(sources)
     if cfg.max_clips is not None:
         sources = sources[: cfg.max_clips]

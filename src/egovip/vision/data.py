@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,23 +181,55 @@ def dataset_camera(root: Path):
         raise InputError(manifest, str(e)) from None
 
 
+def data_roots(data: str | Path | Sequence[str | Path]) -> list[Path]:
+    """The dataset folders of a ``--data`` value: one folder or a list of them."""
+    roots = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
+    if not roots:
+        raise InputError("--data", "no dataset folder given")
+    return roots
+
+
+def _camera_key(cam) -> tuple:
+    return (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.skew,
+            tuple(np.round(np.asarray(cam.D, float), 12)))
+
+
+def _concat_labels(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The labels of several folders' splits as one (``frame`` only when all have it)."""
+    if len(parts) == 1:
+        return parts[0]
+    out = {k: np.concatenate([p[k] for p in parts]) for k in ("path", *LABEL_FIELDS[1:])}
+    if all("frame" in p for p in parts):
+        out["frame"] = np.concatenate([p["frame"] for p in parts])
+    return out
+
+
 class DetectorDataset(Dataset):
     """Samples of one split: ``image`` (3, m, m) float32 normalised, ``p`` (K, 2) normalised
     DSNT coordinates of the labels (NaN where a joint has no pixel), ``inv_depth`` (K,),
-    ``depth`` (K,) metres, ``code`` (K,) int64 visibility codes, ``index``."""
+    ``depth`` (K,) metres, ``code`` (K,) int64 visibility codes, ``index``.
 
-    def __init__(self, root: str | Path, split: str, input_size: int,
+    ``root`` is one ``egovip dataset`` folder or several (their splits are joined; their rigs'
+    left cameras must be the same, e.g. a set and the extra bodies of ``--first-body``)."""
+
+    def __init__(self, root: str | Path | Sequence[str | Path], split: str, input_size: int,
                  augment: AugmentConfig | None = None, seed: int = 0):
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise InputError(self.root, "dataset folder not found")
+        self.roots = data_roots(root)
+        for r in self.roots:
+            if not r.is_dir():
+                raise InputError(r, "dataset folder not found")
+        self.root = self.roots[0]
         self.split = split
         self.input_size = int(input_size)
         self.augment = augment or AugmentConfig(enabled=False)
         self.seed = int(seed)
         self.epoch = 0
         self.camera = dataset_camera(self.root)
-        self.labels = load_split_labels(self.root, split)
+        for r in self.roots[1:]:
+            if _camera_key(dataset_camera(r)) != _camera_key(self.camera):
+                raise InputError(r / "dataset.json", f"its camera differs from {self.root}'s: "
+                                 "one detector set needs one camera model")
+        self.labels = _concat_labels([load_split_labels(r, split) for r in self.roots])
         self.image_size = self.camera.width
         if self.camera.width != self.camera.height:
             raise InputError(self.root / "dataset.json",

@@ -156,15 +156,28 @@ def export_onnx(checkpoint: str | Path, out: str | Path, heatmaps: bool = False,
     return ExportResult(onnx=out, card=cpath, max_abs_diff=diff)
 
 
-def data_license(data: str | None) -> str:
+def _data_list(data: str | list[str] | None) -> list[str]:
+    if not data:
+        return []
+    return [data] if isinstance(data, str) else [str(d) for d in data]
+
+
+def data_license(data: str | list[str] | None) -> str:
     """The licence condition the training data puts on the weights: the Bandai-Namco motion
-    clips are CC BY-NC 4.0, so weights trained on them are for non-commercial use only."""
-    if not data or not (Path(data) / "dataset.json").is_file():
+    clips are CC BY-NC 4.0, so weights trained on them are for non-commercial use only.
+    ``data`` is one dataset folder or several (the strictest condition of them all)."""
+    folders = _data_list(data)
+    if not folders:
         return "unknown (the training set's dataset.json was not found)"
-    try:
-        clips = json.loads((Path(data) / "dataset.json").read_text()).get("clips", {})
-    except json.JSONDecodeError:
-        return "unknown (the training set's dataset.json is not valid JSON)"
+    clips: dict = {}
+    for folder in folders:
+        if not (Path(folder) / "dataset.json").is_file():
+            return f"unknown (the training set's dataset.json was not found in {folder})"
+        try:
+            clips.update({f"{folder}/{k}": v for k, v in json.loads(
+                (Path(folder) / "dataset.json").read_text()).get("clips", {}).items()})
+        except json.JSONDecodeError:
+            return f"unknown ({folder}/dataset.json is not valid JSON)"
     if any("bandai" in str(c.get("source", "")).lower() for c in clips.values()):
         return ("CC BY-NC 4.0: trained on the Bandai-Namco-Research-Motiondataset "
                 "(c) 2022 Bandai Namco Research Inc.; non-commercial use only, with attribution")
@@ -239,7 +252,8 @@ def model_card_markdown(card: dict) -> str:
         f"- input: {card['input']['normalisation']}, RGB, NCHW, left-camera view "
         "(the right view flipped)",
         f"- outputs: {', '.join(card['outputs'])}; visible if conf > {card['conf_threshold']}",
-        f"- trained on: `{t.get('data')}`, {t.get('step')} steps ({t.get('epoch')} epochs), "
+        f"- trained on: `{' '.join(_data_list(t.get('data')))}`, {t.get('step')} steps "
+        f"({t.get('epoch')} epochs), "
         f"{(t.get('elapsed_s') or 0) / 60:.1f} min",
         f"- ONNX check: max |onnx - torch| = {card['onnx_max_abs_diff']:.2g}",
         f"- data licence: {card['data_license']}",
@@ -252,7 +266,8 @@ def model_card_markdown(card: dict) -> str:
     cfg = t.get("config") or {}
     if cfg:
         lines += ["", "Command:", "", "```",
-                  f"egovip train detector --data {cfg.get('data')} --preset {cfg.get('preset')} "
+                  f"egovip train detector --data {' '.join(_data_list(cfg.get('data')))} "
+                  f"--preset {cfg.get('preset')} "
                   f"--variant {cfg.get('variant')} --epochs {cfg.get('epochs')} "
                   + (f"--max-steps {cfg['max_steps']} " if cfg.get("max_steps") else "")
                   + (f"--max-minutes {cfg['max_minutes']:g} " if cfg.get("max_minutes") else "")

@@ -36,6 +36,7 @@ from egovip.vision.data import (
     AugmentConfig,
     DetectorDataset,
     EpochSampler,
+    data_roots,
     leg_oversampling_weights,
     make_loader,
 )
@@ -53,8 +54,9 @@ CHECKPOINT_FORMAT = "egovip-detector-checkpoint"
 class TrainConfig:
     """One training run (saved in ``config.json``)."""
 
-    data: str
-    """Dataset folder written by ``egovip dataset``."""
+    data: str | list[str]
+    """Dataset folder written by ``egovip dataset``, or a list of them (their splits joined:
+    ``egovip train detector --data A B``)."""
     out: str
     """Output folder (checkpoints, logs)."""
     preset: str = "fast"
@@ -325,7 +327,7 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
         torch.set_num_threads(int(cfg.threads))
     dist_info, device = _init_distributed(cfg.device)
     out = Path(cfg.out)
-    data = Path(cfg.data)
+    data = data_roots(cfg.data)
     net_cfg = cfg.network()
     last_path, best_path = out / "last.pt", out / "best.pt"
     if last_path.exists() and not cfg.resume:
@@ -336,11 +338,12 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
 
     train_set = DetectorDataset(data, "train", net_cfg.input_size, cfg.augment, cfg.seed)
     if len(train_set) < cfg.batch * dist_info.world:
-        raise InputError(data / "detector" / "train", f"{len(train_set)} training images, fewer "
+        raise InputError(data[0] / "detector" / "train", f"{len(train_set)} training images, fewer "
                          f"than one batch of {cfg.batch} per rank")
     val_set = DetectorDataset(data, cfg.val_split, net_cfg.input_size, None, cfg.seed)
     if len(val_set) == 0:
-        log.warning("%s has no %r images: best.pt follows the training loss", data, cfg.val_split)
+        log.warning("%s has no %r images: best.pt follows the training loss",
+                    ", ".join(map(str, data)), cfg.val_split)
     val_loader = None
     if len(val_set):
         n_val = len(val_set) if cfg.val_max_samples is None else min(len(val_set),
