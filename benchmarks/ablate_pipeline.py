@@ -33,8 +33,9 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 ``--detections MODEL.onnx`` detects every capture with that detector export first (cached as
-``results/<clip>/det_<model stem>-<hash of the file>.npz``; the wearer-scale correction of its
-card applied as in the pipeline): does a newly trained detector help end to end? ::
+``results/<clip>/det_<model stem>-<hash of the file and its card>.npz``; the wearer-scale
+correction of its card applied as in the pipeline): does a newly trained detector help end to
+end? ::
 
     .venv/bin/python benchmarks/ablate_pipeline.py build/compare_val --variants base \
         --detections build/det_ft2.onnx
@@ -146,16 +147,24 @@ def with_true_joints(det, truth, joints: list[int]):
     return det
 
 
+def detections_cache_path(folder: Path, clip_name: str, model: Path) -> Path:
+    """Where the detections of ``model`` on one capture are cached: named by the hash of the
+    model's bytes and of its card's (which holds the wearer-scale correction)."""
+    card = model.with_suffix(".json")
+    digest = hashlib.sha1(model.read_bytes() + (card.read_bytes() if card.is_file() else b"")
+                          ).hexdigest()[:10]
+    return folder / "results" / clip_name / f"det_{model.stem}-{digest}.npz"
+
+
 def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
     """The detections file of one capture: ``results/<clip>/<detections>.npz``, or for a
     detector export ``MODEL.onnx`` its cache ``det_<stem>-<hash>.npz`` (the hash of the
-    file's bytes, so a retrained model under the same name is detected afresh), made on
-    first use."""
+    file's bytes and of its model card, so a retrained model under the same name, or a
+    refitted wearer-scale correction in its card, is detected afresh), made on first use."""
     if not detections.endswith(".onnx"):
         return folder / "results" / clip.name / f"{detections}.npz"
     model = Path(detections)
-    digest = hashlib.sha1(model.read_bytes()).hexdigest()[:10]
-    path = folder / "results" / clip.name / f"det_{model.stem}-{digest}.npz"
+    path = detections_cache_path(folder, clip.name, model)
     if not path.is_file():
         from egovip.vision.detector import Detector, save_detections
 

@@ -134,3 +134,20 @@ def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_pat
         ab.main([str(compared), "--skip-clips", "nope"])
     with pytest.raises(SystemExit, match="unknown variant"):
         ab.run_variant(compared, "base+magic", "ours", "det_fast")
+
+
+def test_ablation_detections_cache_follows_the_model_and_its_card(tmp_path):
+    """A refitted wearer-scale correction (in the card) or retrained weights under the same
+    file name must not reuse detections cached for the old ones."""
+    ab = _ablate_module()
+    model = tmp_path / "det.onnx"
+    model.write_bytes(b"weights-1")
+    model.with_suffix(".json").write_text('{"depth_scale": 1}')
+    p1 = ab.detections_cache_path(tmp_path, "clip", model)
+    assert p1 == ab.detections_cache_path(tmp_path, "clip", model)
+    model.with_suffix(".json").write_text('{"depth_scale": 2}')
+    p2 = ab.detections_cache_path(tmp_path, "clip", model)
+    model.write_bytes(b"weights-2")
+    p3 = ab.detections_cache_path(tmp_path, "clip", model)
+    assert len({p1, p2, p3}) == 3 and p1.parent == tmp_path / "results" / "clip"
+    assert p1.name.startswith("det_det-")
