@@ -90,8 +90,9 @@ def make_dataset(root: Path, n_train: int = 16, n_val: int = 8, seed: int = 0) -
             name = f"{i:06d}_left.png"
             cv2.imwrite(str(folder / name), img[..., ::-1])
             rows.append(dict(image=name, frame=i, view=0, flipped=False, **lab))
-        np.savez_compressed(folder / "labels.npz",
-                            **{k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]})
+        if rows:  # n = 0: an empty split (a set built without images)
+            np.savez_compressed(folder / "labels.npz",
+                                **{k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]})
     return root
 
 
@@ -508,6 +509,11 @@ def test_several_dataset_folders_train_as_one_and_the_card_names_them_all(datase
         DetectorDataset([dataset, other], "train", 64)
     cfg = dataclasses.replace(tiny_config(dataset, tmp_path / "run", epochs=1),
                               data=[str(dataset), str(extra)])
+    empty = make_dataset(tmp_path / "empty", n_train=0, n_val=0)
+    assert DetectorDataset([dataset, empty], "train", 64).counts == [16, 0]
+    with pytest.raises(InputError, match="no training images"):
+        train_detector(dataclasses.replace(cfg, data=[str(dataset), str(empty)],
+                                           out=str(tmp_path / "run0")))
     run = train_detector(cfg)
     assert run.steps == 3  # 24 images, batch 8
     export_onnx(run.last_checkpoint, tmp_path / "two.onnx")
@@ -588,14 +594,16 @@ def test_ground_truth_detector_and_scores(tmp_path):
         evaluate_detections(cap, Detections.stack([noisy.frame(0)], "x"))
 
 
-def test_model_card_command_parses_back_to_the_run_config():
-    """The card's command, read by the CLI, gives the run's training settings."""
+@pytest.mark.parametrize("data", ["build/ds", ["build/ds", "build/ds_b1"]])
+def test_model_card_command_parses_back_to_the_run_config(data):
+    """The card's command, read by the CLI, gives the run's training settings (one dataset
+    folder or several)."""
     import shlex
 
     from egovip.cli import build_parser
     from egovip.vision.export import model_card_markdown
 
-    cfg = TrainConfig(data="build/ds", out="build/run", epochs=3, max_steps=7000,
+    cfg = TrainConfig(data=data, out="build/run", epochs=3, max_steps=7000,
                       max_minutes=88.0, threads=2, lr=1e-3, leg_oversample=3.0,
                       precision="bf16", seed=5, init_from="weights/detector_fast.onnx",
                       warmup_steps=200, val_every=925)
@@ -606,7 +614,8 @@ def test_model_card_command_parses_back_to_the_run_config():
     md = model_card_markdown(card)
     line = next(x for x in md.splitlines() if x.startswith("egovip train detector"))
     args = build_parser().parse_args(shlex.split(line)[1:])
-    for key in ("data", "out", "preset", "variant", "epochs", "max_steps", "max_minutes",
+    assert (args.data[0] if len(args.data) == 1 else args.data) == cfg.data
+    for key in ("out", "preset", "variant", "epochs", "max_steps", "max_minutes",
                 "batch", "lr", "leg_oversample", "precision", "threads", "workers", "seed",
                 "warmup_steps", "val_every"):
         assert getattr(args, key) == getattr(cfg, key), key

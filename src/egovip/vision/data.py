@@ -229,7 +229,10 @@ class DetectorDataset(Dataset):
             if _camera_key(dataset_camera(r)) != _camera_key(self.camera):
                 raise InputError(r / "dataset.json", f"its camera differs from {self.root}'s: "
                                  "one detector set needs one camera model")
-        self.labels = _concat_labels([load_split_labels(r, split) for r in self.roots])
+        parts = [load_split_labels(r, split) for r in self.roots]
+        self.counts = [len(part["path"]) for part in parts]
+        """Images of the split in each folder, in ``roots`` order."""
+        self.labels = _concat_labels(parts)
         self.image_size = self.camera.width
         if self.camera.width != self.camera.height:
             raise InputError(self.root / "dataset.json",

@@ -337,6 +337,11 @@ def train_detector(cfg: TrainConfig) -> TrainResult:
         raise InputError(last_path, "nothing to resume: checkpoint not found")
 
     train_set = DetectorDataset(data, "train", net_cfg.input_size, cfg.augment, cfg.seed)
+    if len(data) > 1:  # a folder that adds nothing is a mistake, not a smaller run
+        for root, n in zip(data, train_set.counts):
+            if n == 0:
+                raise InputError(root / "detector" / "train", "no training images (built with "
+                                 "--image-stride 0, or its images were deleted): drop it from --data")
     if len(train_set) < cfg.batch * dist_info.world:
         raise InputError(data[0] / "detector" / "train", f"{len(train_set)} training images, fewer "
                          f"than one batch of {cfg.batch} per rank")
