@@ -121,6 +121,8 @@ def test_splits_filter_builds_only_those_clips_and_bad_values_are_refused(tmp_pa
     built = {p.stem for p in (tmp_path / "s" / "done").glob("*.json")}
     assert built == {f"{c}__b0" for c in clips if splits[c] == keep}
     assert summary["jobs"] == sum(s == keep for s in splits.values())
+    manifest = json.loads((tmp_path / "s" / "dataset.json").read_text())
+    assert set(manifest["clips"]) == {c for c in clips if splits[c] == keep}
     with pytest.raises(InputError, match="splits"):
         build_dataset(["walk"], tmp_path / "x", DatasetConfig(splits=("training",)))
     with pytest.raises(InputError, match="first_body"):

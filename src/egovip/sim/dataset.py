@@ -216,8 +216,10 @@ def build_dataset(sources: list[str], out: Path, cfg: DatasetConfig) -> dict:
     manifest.write_text(json.dumps(dict(
         format="egovip-dataset", version=1, config=cfg_dict,
         rig=default_rig(imus=cfg.imus).to_dict(),
-        clips={clip_name(s): dict(source=s, split=split_of(clip_name(s), cfg.seed, cfg.test_fraction,
-                                                              cfg.val_fraction)) for s in sources},
+        clips={c: dict(source=s, split=sp) for s in sources
+               for c, sp in [(clip_name(s), split_of(clip_name(s), cfg.seed, cfg.test_fraction,
+                                                      cfg.val_fraction))]
+               if sp in cfg.splits},
     ), indent=2))
     todo = [j for j in jobs if not (out / "done" / f"{j['job']}.json").exists()]
     log.info("%d jobs, %d already done", len(jobs), len(jobs) - len(todo))
