@@ -123,6 +123,16 @@ def test_splits_filter_builds_only_those_clips_and_bad_values_are_refused(tmp_pa
     assert summary["jobs"] == sum(s == keep for s in splits.values())
     manifest = json.loads((tmp_path / "s" / "dataset.json").read_text())
     assert set(manifest["clips"]) == {c for c in clips if splits[c] == keep}
+    # another split into the same folder adds to it: the manifest keeps the clips built before
+    other = next(s for s in ("train", "val", "test") if s != keep and s in splits.values())
+    build_dataset(clips, tmp_path / "s", DatasetConfig(**{**cfg.__dict__, "splits": (other,)}))
+    manifest = json.loads((tmp_path / "s" / "dataset.json").read_text())
+    assert set(manifest["clips"]) == {c for c in clips if splits[c] in (keep, other)}
+    assert {p.stem for p in (tmp_path / "s" / "done").glob("*.json")} == {
+        f"{c}__b0" for c in clips if splits[c] in (keep, other)}
+    (tmp_path / "s" / "dataset.json").write_text("{not json")
+    with pytest.raises(InputError, match="invalid JSON"):
+        build_dataset(clips, tmp_path / "s", cfg)
     with pytest.raises(InputError, match="splits"):
         build_dataset(["walk"], tmp_path / "x", DatasetConfig(splits=("training",)))
     with pytest.raises(InputError, match="first_body"):

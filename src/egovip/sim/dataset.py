@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egovip.errors import InputError
+from egovip.errors import InputError, load_json
 
 log = logging.getLogger(__name__)
 
@@ -206,20 +206,24 @@ def build_dataset(sources: list[str], out: Path, cfg: DatasetConfig) -> dict:
     jobs = _jobs(sources, cfg)
     manifest = out / "dataset.json"
     cfg_dict = dataclasses.asdict(cfg)
+    # The clips this run builds; a resumed or extended folder keeps the ones built before
+    # (another --splits or --first-body into the same folder adds to it).
+    clips = {clip_name(s): dict(source=s, split=split_of(clip_name(s), cfg.seed,
+                                                         cfg.test_fraction, cfg.val_fraction))
+             for s in sources}
+    clips = {c: v for c, v in clips.items() if v["split"] in cfg.splits}
     if manifest.exists():
-        old = json.loads(manifest.read_text())
-        if old.get("config", {}).get("seed") != cfg.seed:
-            raise InputError(manifest, f"this folder was built with seed {old['config'].get('seed')}, "
+        old = load_json(manifest, "dataset manifest")
+        old_seed = old.get("config", {}).get("seed") if isinstance(old, dict) else None
+        if old_seed != cfg.seed:
+            raise InputError(manifest, f"this folder was built with seed {old_seed}, "
                              f"not {cfg.seed}; use another --out")
+        clips = {**old.get("clips", {}), **clips}
     from egovip.rig.headset import default_rig
 
     manifest.write_text(json.dumps(dict(
         format="egovip-dataset", version=1, config=cfg_dict,
-        rig=default_rig(imus=cfg.imus).to_dict(),
-        clips={c: dict(source=s, split=sp) for s in sources
-               for c, sp in [(clip_name(s), split_of(clip_name(s), cfg.seed, cfg.test_fraction,
-                                                      cfg.val_fraction))]
-               if sp in cfg.splits},
+        rig=default_rig(imus=cfg.imus).to_dict(), clips=clips,
     ), indent=2))
     todo = [j for j in jobs if not (out / "done" / f"{j['job']}.json").exists()]
     log.info("%d jobs, %d already done", len(jobs), len(jobs) - len(todo))
