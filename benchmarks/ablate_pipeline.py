@@ -54,7 +54,6 @@ the ground-truth detector's: which joints' detection errors cost the most.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -67,6 +66,7 @@ from egovip.evaluate import frame_errors, summarize
 from egovip.fusion.imu_calib import ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
+from egovip.paths import weights_digest
 from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig, StatureConfig
 from egovip.vision.detector import (
     GroundTruthDetector,
@@ -150,10 +150,7 @@ def with_true_joints(det, truth, joints: list[int]):
 def detections_cache_path(folder: Path, clip_name: str, model: Path) -> Path:
     """Where the detections of ``model`` on one capture are cached: named by the hash of the
     model's bytes and of its card's (which holds the wearer-scale correction)."""
-    card = model.with_suffix(".json")
-    digest = hashlib.sha1(model.read_bytes() + (card.read_bytes() if card.is_file() else b"")
-                          ).hexdigest()[:10]
-    return folder / "results" / clip_name / f"det_{model.stem}-{digest}.npz"
+    return folder / "results" / clip_name / f"det_{weights_digest(model).replace('@', '-')}.npz"
 
 
 def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:

@@ -69,6 +69,40 @@ def test_compare_recomputes_a_result_made_with_another_configuration(compared):
     assert cached_result_is_current(load_result(stale), "ours")
 
 
+def test_compare_redoes_detections_and_results_of_retrained_weights(compared, tmp_path,
+                                                                    monkeypatch):
+    """A detector retrained under the same file name (here: its card changed) makes the
+    cached detections and the ``ours`` / ``ours8`` results stale; HG3D's and DIP's stay."""
+    import shutil
+
+    import egovip.pipeline as pipeline
+    from egovip.pipeline import load_result
+
+    shipped = pipeline.default_detector_path("ours")
+    model = tmp_path / shipped.name
+    shutil.copy(shipped, model)
+    card = json.loads(shipped.with_suffix(".json").read_text())
+    card["note"] = "retrained"
+    model.with_suffix(".json").write_text(json.dumps(card))
+    original = pipeline.default_detector_path
+    monkeypatch.setattr(pipeline, "default_detector_path",
+                        lambda method: model if method != "hg3d" else original(method))
+    res = compared / "results" / "kick"
+    files = {n: res / n for n in ("det_fast.npz", "ours.npz", "ours8.npz", "det_hg3d.npz",
+                                  "hg3d.npz", "dip.npz")}
+    before = {n: f.stat().st_mtime_ns for n, f in files.items()}
+    assert main(["compare", "--motions", "wave", "kick", "--seconds", "1", "--out", str(compared),
+                 "--lod", "low", "--seed", "3"]) == 0
+    changed = {n for n, f in files.items() if f.stat().st_mtime_ns != before[n]}
+    assert changed == {"det_fast.npz", "ours.npz", "ours8.npz"}
+    from egovip.compare import method_weights
+    from egovip.vision.detector import load_detections
+
+    assert load_detections(files["det_fast.npz"]).detector == method_weights("ours")["detector"]
+    assert load_result(files["ours.npz"]).config["weights"] == method_weights("ours")
+    assert method_weights("ours")["detector"].startswith("detector_fast@")
+
+
 def test_findings_are_checked_not_asserted():
     def rep(tot, occ, out, std, ori):
         by = {"total": {"mean": tot, "std": std, "count": 1}, "visible": {"mean": 1.0, "std": 1, "count": 1},

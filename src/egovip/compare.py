@@ -13,9 +13,11 @@ For each motion (a BVH/AMC file, a folder of them, or a built-in name) it synthe
 
 and prints table 2. Re-running reuses finished captures, detections and results (delete a file
 to recompute it); a result whose saved configuration is not the one this run would use (a
-default changed since) is recomputed (``cached_result_is_current``). A retrained network
-under the same file name is not detected: delete the results then. ``ours`` and ``ours8``
-share one detector pass per capture.
+default changed since), or that was made with other weights (``method_weights``: the
+detector, orientation network or DIP file and its model card, by content, so a network
+retrained under the same file name counts as other weights), is recomputed
+(``cached_result_is_current``), and so are cached detections of another detector. ``ours``
+and ``ours8`` share one detector pass per capture.
 """
 
 from __future__ import annotations
@@ -116,12 +118,36 @@ def _make_capture(motion: str, folder: Path, cfg: CompareConfig, index: int) -> 
     return folder
 
 
+def method_weights(method: str) -> dict[str, str]:
+    """The shipped weights a method's results depend on, each named by
+    ``egovip.paths.weights_digest`` (file stem and hash of the file and its card)."""
+    from egovip.paths import weights_digest
+    from egovip.pipeline import default_detector_path, default_orient_path
+
+    if method == "dip":
+        from egovip.baselines.dip import default_dip_path
+
+        return {"dip": weights_digest(default_dip_path())}
+    out = {"detector": weights_digest(default_detector_path(method))}
+    if method == "ours":
+        out["orient_net"] = weights_digest(default_orient_path())
+    return out
+
+
 def _detections(cap, path: Path, model: Path, threads: int):
+    """The cached detections of ``model`` on a capture (their ``detector`` field holds the
+    model's ``weights_digest``), made afresh if missing or made by other weights."""
+    from egovip.paths import weights_digest
     from egovip.vision.detector import Detector, detect_capture, load_detections, save_detections
 
+    tag = weights_digest(model)
     if path.exists():
-        return load_detections(path)
-    det = detect_capture(cap, Detector.from_file(model, threads=threads))
+        det = load_detections(path)
+        if det.detector == tag:
+            return det
+        log.info("%s: made by %s, not %s: detecting again", path, det.detector, tag)
+    det = dataclasses.replace(detect_capture(cap, Detector.from_file(model, threads=threads)),
+                              detector=tag)
     save_detections(path, det)
     return det
 
@@ -139,18 +165,29 @@ def run_method(cap, method: str, clip_dir: Path, threads: int = 2):
     return reconstruct(cap, ReconstructorConfig(method=method), detections=det, progress=False)
 
 
+def _stamp_weights(result, method: str):
+    """Record ``method_weights`` in the result's config (what ``cached_result_is_current``
+    checks)."""
+    config = dict(result.config) if isinstance(result.config, dict) else {}
+    config["weights"] = method_weights(method)
+    result.config = config
+    return result
+
+
 def cached_result_is_current(result, method: str) -> bool:
-    """A result file of an earlier run can be reused only if it was made with the
-    configuration this run would use (``ReconstructorConfig(method)`` as saved in the result;
-    DIP results are always reused): a cached ``ours`` from before a change of a default is
-    recomputed, not silently mixed into the tables."""
+    """A result file of an earlier run can be reused only if it was made with the weights
+    (``method_weights``) and the configuration (``ReconstructorConfig(method)``; DIP has no
+    other) this run would use: a cached ``ours`` from before a retraining or a change of a
+    default is recomputed, not silently mixed into the tables."""
+    config = result.config if isinstance(result.config, dict) else {}
+    if config.get("weights") != method_weights(method):
+        return False
     if method == "dip":
         return True
     from egovip.pipeline import ReconstructorConfig
 
     expected = json.loads(json.dumps(ReconstructorConfig(method=method).to_dict()))
-    saved = (result.config or {}).get("reconstructor") if isinstance(result.config, dict) else None
-    return saved == expected
+    return config.get("reconstructor") == expected
 
 
 def run_compare(cfg: CompareConfig) -> dict:
@@ -183,11 +220,11 @@ def run_compare(cfg: CompareConfig) -> dict:
         path = res_dir / f"{method}.npz"
         result = load_result(path) if path.exists() else None
         if result is not None and not cached_result_is_current(result, method):
-            log.info("%s: %s was made with another configuration: recomputing", clip.name,
-                     path.name)
+            log.info("%s: %s was made with other weights or another configuration: "
+                     "recomputing", clip.name, path.name)
             result = None
         if result is None:
-            result = run_method(cap, method, res_dir, cfg.threads)
+            result = _stamp_weights(run_method(cap, method, res_dir, cfg.threads), method)
             save_result(result, path)
         clip.results[method] = path
         fe = frame_errors(cap.groundtruth, result)

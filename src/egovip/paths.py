@@ -30,3 +30,18 @@ def shared_data_dir() -> Path | None:
     checkout = Path(__file__).resolve().parents[2]
     p = checkout.parent / "shared" / "data" / "bandai_bvh"
     return p if p.is_dir() else None
+
+
+def weights_digest(path: str | Path) -> str:
+    """``<stem>@<sha1[:12]>`` of a weights file and of its model card beside it
+    (``MODEL.json``, if any): names exactly which weights made a cached artifact, so a
+    network retrained under the same file name, or a card whose correction was refitted, is
+    told apart from the old one."""
+    import hashlib
+
+    path = Path(path)
+    card = path.with_suffix(".json")
+    h = hashlib.sha1(path.read_bytes())
+    if card.is_file():
+        h.update(card.read_bytes())
+    return f"{path.stem}@{h.hexdigest()[:12]}"
