@@ -219,8 +219,14 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
                 rec._orient = _TrueUpperBones(rec._orient, np.asarray(gt["bone_rot"]), which)
         errs.append(frame_errors(gt, rec.run(cap, detections=det, progress=False)))
     s = summarize(errs, variant)
-    return {k: {c: round(s[k][c]["mean"], 2) for c in ("total", "visible", "occluded", "outside")}
-            for k in ("position_cm", "orientation_deg")}
+    return {k: {c: None if s[k][c]["mean"] is None else round(s[k][c]["mean"], 2)
+                for c in ("total", "visible", "occluded", "outside")}
+            for k in ("position_cm", "orientation_deg")}  # None: no joint of that class
+
+
+def _fmt(means: dict) -> str:
+    """``tot / vis / occ / out`` with ``-`` for a class without joints."""
+    return " / ".join("-" if v is None else f"{v:.2f}" for v in means.values())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -267,8 +273,7 @@ def main(argv: list[str] | None = None) -> int:
                         args.orient_net, skip)
         out[v] = r
         p, o = r["position_cm"], r["orientation_deg"]
-        sys.stdout.write(f"| {v} | {' / '.join(f'{p[c]:.2f}' for c in p)} | "
-                         f"{' / '.join(f'{o[c]:.2f}' for c in o)} |\n")
+        sys.stdout.write(f"| {v} | {_fmt(p)} | {_fmt(o)} |\n")
         sys.stdout.flush()
     if args.json:
         args.json.write_text(json.dumps(dict(method=args.method, detections=args.detections,

@@ -217,6 +217,17 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     # a bad method name, a missing capture: one line, exit 2
     assert main(["reconstruct", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "egovip: error:" in capsys.readouterr().err
+    # --ignore-detections: 'none' uses every joint; an unknown joint is a one-line error
+    every = tmp_path / "every.npz"
+    assert main(["reconstruct", str(cap8.path), "--out", str(every), "--method", "ours8",
+                 "--detections", str(det), "--no-shape", "--ignore-detections", "none"]) == 0
+    assert load_result(every).config["reconstructor"]["ignore_detections"] == []
+    assert load_result(out).config["reconstructor"]["ignore_detections"] == ["l_ankle", "r_ankle"]
+    capsys.readouterr()
+    assert main(["reconstruct", str(cap8.path), "--out", str(every), "--method", "ours8",
+                 "--detections", str(det), "--ignore-detections", "l_ankle,l_foot"]) == 2
+    err = capsys.readouterr().err
+    assert "'l_foot'" in err and len(err.strip().splitlines()) == 1
 
 
 def test_the_shipped_orientation_network_exists():
@@ -463,3 +474,42 @@ def test_visual_hold_reaches_the_network_when_the_detector_flickers(cap8, gt_det
     b = plain.run(cap8, detections=flicker, progress=False)
     upper_arms = [sk.LIMB_BONES.index("l_upper_arm"), sk.LIMB_BONES.index("r_upper_arm")]
     assert np.abs(a.bone_rot[:, upper_arms] - b.bone_rot[:, upper_arms]).max() > 1e-3
+
+
+def test_ignored_detections_count_as_unseen_everywhere(cap8, gt_det):
+    """``ignore_detections`` (default: the ankles) is the same run as detections whose
+    ignored joints were never reported visible: they reach neither the multi-view step,
+    the calibration, the network nor the body fit, and forward kinematics places them."""
+    ankles = [sk.J["l_ankle"], sk.J["r_ankle"]]
+    gt_det = _all_visible(gt_det)  # every joint reported seen (the walk hides its feet)
+    hidden = dataclasses.replace(gt_det, visible=gt_det.visible.copy())
+    hidden.visible[:, :, ankles] = False
+    for method in ("ours", "ours8"):
+        default = Reconstructor(cap8.rig, _config(method), fps=cap8.fps).run(
+            cap8, detections=gt_det, progress=False)
+        oracle = Reconstructor(cap8.rig, _config(method, ignore_detections=()),
+                               fps=cap8.fps).run(cap8, detections=hidden, progress=False)
+        used = Reconstructor(cap8.rig, _config(method, ignore_detections=()),
+                             fps=cap8.fps).run(cap8, detections=gt_det, progress=False)
+        np.testing.assert_array_equal(default.joints, oracle.joints)
+        assert not default.joint_observed[:, ankles].any()
+        assert used.joint_observed[:, ankles].any()
+        assert not np.array_equal(used.joints, default.joints)
+        # the raw detections are kept in the result as the detector gave them
+        np.testing.assert_array_equal(default.det_visible, gt_det.visible)
+    # hg3d (the paper's visual baseline) uses every joint whatever the setting
+    a = Reconstructor(cap8.rig, _config("hg3d"), fps=cap8.fps).run(
+        cap8, detections=gt_det, progress=False)
+    b = Reconstructor(cap8.rig, _config("hg3d", ignore_detections=()), fps=cap8.fps).run(
+        cap8, detections=gt_det, progress=False)
+    np.testing.assert_array_equal(a.joints, b.joints)
+
+
+def test_ignore_detections_rejects_bad_joint_names():
+    assert ReconstructorConfig(ignore_detections=["l_knee"]).ignore_detections == ("l_knee",)
+    with pytest.raises(InputError, match="unknown joint.*'l_foot'"):
+        ReconstructorConfig(ignore_detections=("l_foot",))
+    with pytest.raises(InputError, match="torso joints"):
+        ReconstructorConfig(ignore_detections=("l_hip",))
+    with pytest.raises(InputError, match="tuple of joint names"):
+        ReconstructorConfig(ignore_detections="l_ankle")

@@ -291,6 +291,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                 raise InputError("--calibration-in/--calibration-out", "dip uses pre-calibrated "
                                  "sensors: it has no IMU calibration to load or save")
 
+            if args.ignore_detections is not None:
+                raise InputError("--ignore-detections", "dip uses no detections")
             result = reconstruct_dip(cap, model=args.dip_model)
             if sender is not None:  # DIP sees 5 future frames: stream the finished result
                 from egovip.stream import stream_result
@@ -299,7 +301,10 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                 sender = None
                 stream_result(result, args.stream)
         else:
-            cfg = ReconstructorConfig(method=args.method, detector=args.detector,
+            ignore = {} if args.ignore_detections is None else {"ignore_detections": (
+                () if args.ignore_detections.strip().lower() == "none"
+                else tuple(n.strip() for n in args.ignore_detections.split(",") if n.strip()))}
+            cfg = ReconstructorConfig(method=args.method, detector=args.detector, **ignore,
                                       orient_net=args.orient_net, detector_threads=args.threads,
                                       orient_mirror=args.orient_mirror,
                                       calibration_passes=args.calibration_passes,
@@ -691,6 +696,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--orient-mirror", action="store_true",
                     help="also run the orientation network on the mirrored window and average "
                          "(0.2-0.9 ms more a frame; docs/orient_net.md)")
+    rc.add_argument("--ignore-detections", default=None, metavar="JOINTS",
+                    help="joints whose detections ours/ours8 do not use, comma separated, or "
+                         "'none' for all of them (default: l_ankle,r_ankle; docs/pipeline.md)")
     rc.add_argument("--dip-model", default=None, metavar="MODEL.onnx", help="default: shipped")
     rc.add_argument("--detections", default=None, metavar="DET.npz",
                     help="use these detections (egovip detect) instead of running the detector")

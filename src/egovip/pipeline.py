@@ -171,6 +171,14 @@ class ReconstructorConfig:
     tip (egovip option; docs/pipeline.md). ``ours`` and ``ours8`` only. Off by default: on the
     comparison clips it changed nothing that matters (5.27 vs 5.21 cm with the network's
     detections, 3.39 vs 3.40 cm with detections from the ground truth)."""
+    ignore_detections: tuple[str, ...] = ("l_ankle", "r_ankle")
+    """Joints whose detections ``ours`` and ``ours8`` do not use (egovip; docs/pipeline.md):
+    they count as unseen, so forward kinematics from the IMUs places them, and they give no
+    visual pairs to the calibration (4.4) nor eq. 14 corrections. The shipped detector's
+    ankles are 11-18 cm off on the validation captures (its training images rarely show
+    them), worse than the IMU leg chain: ignoring them took ``ours`` there from 4.63 to 4.54
+    cm and ``ours8`` from 3.72 to 3.62. ``()`` uses every detection, as the paper does
+    (``egovip reconstruct --ignore-detections none``)."""
     calibration: str | None = None
     """A saved IMU calibration (``Reconstructor.save_calibration``, ``egovip reconstruct
     --calibration-out``) to start from at every ``reset()`` instead of from nothing: the same
@@ -194,6 +202,20 @@ class ReconstructorConfig:
         if not isinstance(self.orient_hold_frames, int) or self.orient_hold_frames < 0:
             raise InputError("ReconstructorConfig.orient_hold_frames", "must be a whole number "
                              f"of at least 0, got {self.orient_hold_frames!r}")
+        if isinstance(self.ignore_detections, str) or not all(
+                isinstance(n, str) for n in self.ignore_detections):
+            raise InputError("ReconstructorConfig.ignore_detections", "must be a tuple of joint "
+                             f"names, got {self.ignore_detections!r}")
+        unknown = [n for n in self.ignore_detections if n not in sk.JOINTS]
+        if unknown:
+            raise InputError("ReconstructorConfig.ignore_detections", f"unknown joint(s) "
+                             f"{', '.join(map(repr, unknown))}; joints: {', '.join(sk.JOINTS)}")
+        torso = [n for n in self.ignore_detections if n in sk.TORSO_JOINTS]
+        if torso:
+            raise InputError("ReconstructorConfig.ignore_detections", f"{', '.join(torso)}: "
+                             "torso joints anchor the body (every other joint hangs from "
+                             "them) and cannot be ignored")
+        object.__setattr__(self, "ignore_detections", tuple(self.ignore_detections))
         if not isinstance(self.calibration_passes, int) or self.calibration_passes < 1:
             raise InputError("--calibration-passes", "must be a whole number of at least 1, "
                              f"got {self.calibration_passes!r}")
@@ -443,6 +465,7 @@ class Reconstructor:
         self.rig = rig
         self.fps = float(fps)
         self.method = cfg.method
+        self._ignored = np.array([sk.J[n] for n in cfg.ignore_detections], dtype=int)
         self._detector = detector
         self.body_model = body_model
         sites = tuple(rig.sites)
@@ -556,6 +579,9 @@ class Reconstructor:
         visible = np.asarray(det.visible, bool)
         if self.method == "hg3d":
             visible = np.ones_like(visible)
+        elif self._ignored.size:
+            visible = visible.copy()
+            visible[:, self._ignored] = False
         dframe = DetectionFrame(px=det.px, depth=det.depth, conf=det.conf, visible=visible,
                                 p_head=det.p_head)
         t1 = time.perf_counter()
