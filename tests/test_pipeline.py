@@ -507,7 +507,7 @@ def test_ignored_detections_count_as_unseen_everywhere(cap8, gt_det):
 
 def test_ignore_detections_rejects_bad_joint_names():
     assert ReconstructorConfig(ignore_detections=["l_knee"]).ignore_detections == ("l_knee",)
-    with pytest.raises(InputError, match="unknown joint.*'l_foot'"):
+    with pytest.raises(InputError, match=r"unknown joint.*'l_foot'"):
         ReconstructorConfig(ignore_detections=("l_foot",))
     with pytest.raises(InputError, match="torso joints"):
         ReconstructorConfig(ignore_detections=("l_hip",))
