@@ -185,3 +185,17 @@ def test_ablation_detections_cache_follows_the_model_and_its_card(tmp_path):
     p3 = ab.detections_cache_path(tmp_path, "clip", model)
     assert len({p1, p2, p3}) == 3 and p1.parent == tmp_path / "results" / "clip"
     assert p1.name.startswith("det_det-")
+
+
+def test_weights_digest_names_the_file_and_card_and_refuses_a_missing_file(tmp_path):
+    from egovip.paths import weights_digest
+
+    model = tmp_path / "net.onnx"
+    model.write_bytes(b"w")
+    a = weights_digest(model)
+    model.with_suffix(".json").write_text("{}")
+    b = weights_digest(model)
+    assert a.startswith("net@") and b.startswith("net@") and a != b
+    assert weights_digest(model) == b
+    with pytest.raises(InputError, match="weights file not found"):
+        weights_digest(tmp_path / "missing.onnx")

@@ -228,6 +228,9 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
                  "--detections", str(det), "--ignore-detections", "l_ankle,l_foot"]) == 2
     err = capsys.readouterr().err
     assert "'l_foot'" in err and len(err.strip().splitlines()) == 1
+    assert main(["reconstruct", str(cap8.path), "--out", str(every), "--method", "hg3d",
+                 "--detections", str(det), "--ignore-detections", "none"]) == 2
+    assert "hg3d" in capsys.readouterr().err
 
 
 def test_the_shipped_orientation_network_exists():

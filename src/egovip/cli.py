@@ -301,6 +301,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                 sender = None
                 stream_result(result, args.stream)
         else:
+            if args.ignore_detections is not None and args.method == "hg3d":
+                raise InputError("--ignore-detections", "hg3d, the paper's visual baseline, "
+                                 "uses every detection")
             ignore = {} if args.ignore_detections is None else {"ignore_detections": (
                 () if args.ignore_detections.strip().lower() == "none"
                 else tuple(n.strip() for n in args.ignore_detections.split(",") if n.strip()))}

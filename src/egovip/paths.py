@@ -39,7 +39,11 @@ def weights_digest(path: str | Path) -> str:
     told apart from the old one."""
     import hashlib
 
+    from egovip.errors import InputError
+
     path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "weights file not found")
     card = path.with_suffix(".json")
     h = hashlib.sha1(path.read_bytes())
     if card.is_file():
