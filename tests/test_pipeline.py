@@ -231,6 +231,10 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert main(["reconstruct", str(cap8.path), "--out", str(every), "--method", "hg3d",
                  "--detections", str(det), "--ignore-detections", "none"]) == 2
     assert "hg3d" in capsys.readouterr().err
+    assert main(["reconstruct", str(cap8.path), "--out", str(every), "--method", "ours8",
+                 "--detections", str(det), "--ignore-detections", " , "]) == 2
+    assert "joint names" in capsys.readouterr().err
+    assert load_result(every).config["reconstructor"]["ignore_detections"] == []  # kept
 
 
 def test_the_shipped_orientation_network_exists():
@@ -514,5 +518,6 @@ def test_ignore_detections_rejects_bad_joint_names():
         ReconstructorConfig(ignore_detections=("l_foot",))
     with pytest.raises(InputError, match="torso joints"):
         ReconstructorConfig(ignore_detections=("l_hip",))
-    with pytest.raises(InputError, match="tuple of joint names"):
-        ReconstructorConfig(ignore_detections="l_ankle")
+    for bad in ("l_ankle", 5, (3,)):
+        with pytest.raises(InputError, match="tuple of joint names"):
+            ReconstructorConfig(ignore_detections=bad)

@@ -304,9 +304,13 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             if args.ignore_detections is not None and args.method == "hg3d":
                 raise InputError("--ignore-detections", "hg3d, the paper's visual baseline, "
                                  "uses every detection")
-            ignore = {} if args.ignore_detections is None else {"ignore_detections": (
-                () if args.ignore_detections.strip().lower() == "none"
-                else tuple(n.strip() for n in args.ignore_detections.split(",") if n.strip()))}
+            ignore = {}
+            if args.ignore_detections is not None:
+                names = tuple(n.strip() for n in args.ignore_detections.split(",") if n.strip())
+                if not names:
+                    raise InputError("--ignore-detections", "give joint names (comma "
+                                     "separated) or 'none'")
+                ignore["ignore_detections"] = () if [n.lower() for n in names] == ["none"] else names
             cfg = ReconstructorConfig(method=args.method, detector=args.detector, **ignore,
                                       orient_net=args.orient_net, detector_threads=args.threads,
                                       orient_mirror=args.orient_mirror,

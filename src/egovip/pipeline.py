@@ -202,7 +202,7 @@ class ReconstructorConfig:
         if not isinstance(self.orient_hold_frames, int) or self.orient_hold_frames < 0:
             raise InputError("ReconstructorConfig.orient_hold_frames", "must be a whole number "
                              f"of at least 0, got {self.orient_hold_frames!r}")
-        if isinstance(self.ignore_detections, str) or not all(
+        if not isinstance(self.ignore_detections, (tuple, list)) or not all(
                 isinstance(n, str) for n in self.ignore_detections):
             raise InputError("ReconstructorConfig.ignore_detections", "must be a tuple of joint "
                              f"names, got {self.ignore_detections!r}")
