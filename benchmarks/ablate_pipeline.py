@@ -29,6 +29,9 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``oracle-rw``: the IMU offsets ``R^W`` replaced by the truth (perfect calibration, 4.4).
 * ``oracle-upper``: the orientation network's upper bones replaced by the truth (4.5).
 * ``oracle-arms`` / ``oracle-thighs``: only the upper arms / only the thighs replaced.
+* ``oracle-thighs=F`` (also ``oracle-upper=F``, ``oracle-arms=F``, F in [0, 1]): the network's
+  rotation moved the fraction F of the way to the truth (along the geodesic), so its angle
+  error shrinks by F: how much better would the network have to be?
 * ``oracle-spine``: the hips pulled to the true spine length instead of the stature cue's.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
@@ -66,6 +69,7 @@ from egovip.evaluate import frame_errors, summarize
 from egovip.fusion.imu_calib import ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
+from egovip.geometry import matrix_to_rotvec, rotvec_to_matrix
 from egovip.paths import weights_digest
 from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig, StatureConfig
 from egovip.vision.detector import (
@@ -103,11 +107,14 @@ class _TrueOffsets(ImuCalibration):
 
 
 class _TrueUpperBones:
-    """Stands in for the orientation network: the true upper bones of frame i."""
+    """Stands in for the orientation network: the true upper bones of frame i, or the
+    network's moved ``fraction`` of the way to them (``R = exp(f log(R_true R_net^T)) R_net``)."""
 
-    def __init__(self, net, bone_rot: np.ndarray, which=(0, 1, 2, 3)) -> None:
+    def __init__(self, net, bone_rot: np.ndarray, which=(0, 1, 2, 3),
+                 fraction: float = 1.0) -> None:
         self.net, self.bone_rot, self.i = net, bone_rot, 0
         self.which = list(which)  # blocks of UPPER_BONES to replace (0, 1 arms; 2, 3 thighs)
+        self.fraction = float(fraction)
 
     def reset(self) -> None:
         self.net.reset()
@@ -115,7 +122,13 @@ class _TrueUpperBones:
 
     def step(self, x, R_root):
         out = np.array(self.net.step(x, R_root))
-        out[self.which] = self.bone_rot[self.i][UPPER_LIMB_IDX][self.which]
+        true = self.bone_rot[self.i][UPPER_LIMB_IDX][self.which]
+        if self.fraction >= 1.0:
+            out[self.which] = true
+        elif self.fraction > 0.0:
+            step = rotvec_to_matrix(self.fraction * matrix_to_rotvec(true @ np.swapaxes(
+                out[self.which], -1, -2)))
+            out[self.which] = step @ out[self.which]
         self.i += 1
         return out
 
@@ -171,10 +184,33 @@ def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
     return path
 
 
+_FRACTION_PARTS = ("oracle-upper", "oracle-arms", "oracle-thighs")
+
+
+def _split_fractions(parts: set[str]) -> tuple[set[str], dict[str, float]]:
+    """``oracle-thighs=0.5`` -> part ``oracle-thighs`` with fraction 0.5 (1 without ``=``)."""
+    names, fractions = set(), {}
+    for p in parts:
+        name, sep, value = p.partition("=")
+        if sep:
+            if name not in _FRACTION_PARTS:
+                raise SystemExit(f"variant part {p!r}: only {', '.join(_FRACTION_PARTS)} take "
+                                 "a fraction")
+            try:
+                f = float(value)
+            except ValueError:
+                f = float("nan")
+            if not 0.0 <= f <= 1.0:
+                raise SystemExit(f"variant part {p!r}: the fraction must be a number in [0, 1]")
+            fractions[name] = f
+        names.add(name)
+    return names, fractions
+
+
 def run_variant(folder: Path, variant: str, method: str, detections: str,
                 gt_joints: str = "", orient_net: str | None = None,
                 skip_clips: tuple[str, ...] = ()) -> dict:
-    parts = set(variant.split("+"))
+    parts, fractions = _split_fractions(set(variant.split("+")))
     unknown = parts - KNOWN
     if unknown:
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
@@ -216,7 +252,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         for part, which in (("oracle-upper", (0, 1, 2, 3)), ("oracle-arms", (0, 1)),
                             ("oracle-thighs", (2, 3))):
             if part in parts and method == "ours":
-                rec._orient = _TrueUpperBones(rec._orient, np.asarray(gt["bone_rot"]), which)
+                rec._orient = _TrueUpperBones(rec._orient, np.asarray(gt["bone_rot"]), which,
+                                              fractions.get(part, 1.0))
         errs.append(frame_errors(gt, rec.run(cap, detections=det, progress=False)))
     s = summarize(errs, variant)
     return {k: {c: None if s[k][c]["mean"] is None else round(s[k][c]["mean"], 2)

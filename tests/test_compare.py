@@ -156,6 +156,15 @@ def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_pat
     for part in ("oracle-arms", "oracle-thighs"):
         half = ab.run_variant(compared, part, "ours", "det_fast")["orientation_deg"]["total"]
         assert oracle["orientation_deg"]["total"] < half < base["orientation_deg"]["total"], part
+    # a fraction of the way to the truth: 0 is the network, 1 the oracle, 0.5 between
+    full = ab.run_variant(compared, "oracle-thighs", "ours", "det_fast")
+    assert ab.run_variant(compared, "oracle-thighs=0", "ours", "det_fast") == base
+    assert ab.run_variant(compared, "oracle-thighs=1", "ours", "det_fast") == full
+    mid = ab.run_variant(compared, "oracle-thighs=0.5", "ours", "det_fast")["orientation_deg"]
+    assert full["orientation_deg"]["total"] < mid["total"] < base["orientation_deg"]["total"]
+    for bad in ("oracle-thighs=2", "oracle-thighs=x", "oracle-rw=0.5"):
+        with pytest.raises(SystemExit, match="fraction"):
+            ab.run_variant(compared, bad, "ours", "det_fast")
     # the network's mirror pass gives another estimate
     assert ab.run_variant(compared, "mirror", "ours", "det_fast") != base
     with pytest.raises(SystemExit, match="orientation network not found"):

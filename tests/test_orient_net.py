@@ -17,9 +17,13 @@ from egovip import skeleton as sk
 from egovip.errors import InputError
 from egovip.fusion import orient_data as od
 from egovip.fusion.orient_net import (
+    THIGH_OUTPUTS,
     OrientationNetwork,
+    OrientLimbSplit,
+    OrientMLP,
     OrientNetConfig,
     OrientTransformer,
+    build_orient_model,
     export_onnx,
     orient_loss,
 )
@@ -417,6 +421,33 @@ def test_loss_eq13_known_values():
     assert orient_loss(y2, y_gt, torch.zeros(2, 4)).direction.item() == 0.0
 
 
+def test_bone_weights_weight_each_bone_in_both_terms():
+    """bone_weights (0, 0, 1, 1): the loss is that of the thighs alone; all 1 is the paper's."""
+    torch.manual_seed(0)
+    y, y_gt = torch.randn(8, 36), torch.randn(8, 36)
+    seen = (torch.rand(8, 4) > 0.5).float()
+    base = orient_loss(y, y_gt, seen, 3.0, unseen_dir_weight=0.5)
+    ones = orient_loss(y, y_gt, seen, 3.0, unseen_dir_weight=0.5, bone_weights=torch.ones(4))
+    assert torch.allclose(base.total, ones.total)
+    w = torch.tensor([0.0, 0.0, 1.0, 1.0])
+    legs = orient_loss(y, y_gt, seen, 3.0, unseen_dir_weight=0.5, bone_weights=w)
+    y2 = y.clone()
+    y2[:, :18] = y_gt[:, :18]  # perfect arms: the thighs-only loss must not see the difference
+    moved = orient_loss(y2, y_gt, seen, 3.0, unseen_dir_weight=0.5, bone_weights=w)
+    assert torch.allclose(legs.total, moved.total) and moved.total < base.total
+    assert orient_loss(y2, y_gt, seen, 3.0, unseen_dir_weight=0.5).total < base.total
+    for bad in ((1, 1, 1), (0, 0, 0, 0), (1, -1, 1, 1)):
+        with pytest.raises(InputError, match="bone_weights"):
+            OrientTrainConfig(bone_weights=bad)
+    from egovip.fusion.orient_train import _bone_weights
+
+    assert _bone_weights("0,0,1,1") == (0.0, 0.0, 1.0, 1.0) and _bone_weights(None) == (1,) * 4
+    with pytest.raises(InputError, match="--bone-weights"):
+        _bone_weights("1,2")
+    cfg = OrientTrainConfig(bone_weights=(0, 0, 1, 1))
+    assert OrientTrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
 def small_model(seed=0) -> OrientTransformer:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -426,11 +457,12 @@ def small_model(seed=0) -> OrientTransformer:
                              output_mean=rng.normal(size=36) * 0.1).eval()
 
 
+@pytest.mark.parametrize("arch", ["transformer", "mlp"])
 @pytest.mark.parametrize("skip", ["lower", "visual"])
-def test_skip_at_zero_head(seq, skip):
+def test_skip_at_zero_head(seq, skip, arch):
     """With the last layer zeroed the network outputs its skip: the lower bone, or (visual) the
     lower bone turned by the smallest rotation onto the visual direction where seen."""
-    m = OrientTransformer(OrientNetConfig(d_model=32, n_layers=1, skip=skip)).eval()
+    m = build_orient_model(OrientNetConfig(arch=arch, d_model=32, n_layers=1, skip=skip)).eval()
     with torch.no_grad():
         m.head.weight.zero_()
         m.head.bias.zero_()
@@ -455,6 +487,58 @@ def test_skip_at_zero_head(seq, skip):
         np.testing.assert_allclose(np.einsum("nij,nj->ni", turn, axis), axis, atol=1e-4)
     with pytest.raises(InputError, match="skip"):
         OrientNetConfig(skip="nope")
+    with pytest.raises(InputError, match="arch"):
+        OrientNetConfig(arch="lstm")
+
+
+def test_mlp_reads_the_strided_frames_exports_and_steps_online(tmp_path, seq):
+    """The MLP sees frames 19, 17, ..., 1 of the window (stride 2, back from the last): a change
+    in frame 0 or 18 leaves its output alone, one in frame 1 does not; ONNX == torch; the online
+    ring buffer == the batch; a window of another length is a one-line error."""
+    torch.manual_seed(0)
+    cfg = OrientNetConfig(arch="mlp", d_model=32, n_layers=2, mlp_stride=2, body_cues=True)
+    model = OrientMLP(cfg).eval()
+    assert model.frames.tolist() == list(range(19, 0, -2))
+    f = od.sequence_features(seq, body_cues=True)
+    w = torch.from_numpy(f.x[od.window_indices(seq.n_frames)][30:40])
+    with torch.no_grad():
+        ref = model(w)
+        for frame, same in ((0, True), (18, True), (1, False), (19, False)):
+            w2 = w.clone()
+            w2[:, frame, :36] += 0.5
+            assert torch.allclose(model(w2), ref) == same, frame
+    net = OrientationNetwork.from_file(export_onnx(model, tmp_path / "mlp.onnx"))
+    assert net.body_cues and net.window == 20
+    windows = f.x[od.window_indices(seq.n_frames)]
+    with torch.no_grad():
+        full = model(torch.from_numpy(windows)).numpy()
+    assert np.abs(net.predict_root(windows) - full).max() < 1e-4
+    R_step = np.stack([net.step(f.x[t], f.R_world_root[t]) for t in range(seq.n_frames)])
+    np.testing.assert_allclose(R_step, od.decode_output(full, f.R_world_root), atol=1e-4)
+    with pytest.raises(InputError, match="windows of 20 frames"):
+        model(w[:, :10])
+
+
+def test_limb_split_takes_the_arms_from_one_network_and_the_thighs_from_the_other(tmp_path, seq):
+    torch.manual_seed(0)
+    arms = small_model()
+    legs = OrientMLP(OrientNetConfig(arch="mlp", d_model=16, n_layers=1)).eval()
+    split = OrientLimbSplit(arms, legs).eval()
+    f = od.sequence_features(seq)
+    w = torch.from_numpy(f.x[od.window_indices(seq.n_frames)])
+    with torch.no_grad():
+        ya, yl, ys = arms(w).numpy(), legs(w).numpy(), split(w).numpy()
+    thigh = np.zeros(36, bool)
+    thigh[THIGH_OUTPUTS] = True
+    assert thigh.sum() == 18 and thigh[18:].all()  # UPPER_BONES: two arms, then two thighs
+    np.testing.assert_array_equal(ys[:, ~thigh], ya[:, ~thigh])
+    np.testing.assert_array_equal(ys[:, thigh], yl[:, thigh])
+    assert np.abs(ya[:, thigh] - yl[:, thigh]).max() > 1e-3
+    net = OrientationNetwork.from_file(export_onnx(split, tmp_path / "split.onnx"))
+    assert np.abs(net.predict_root(w.numpy()) - ys).max() < 1e-4
+    cues = OrientMLP(OrientNetConfig(arch="mlp", d_model=16, n_layers=1, body_cues=True))
+    with pytest.raises(InputError, match="differ in window or features"):
+        OrientLimbSplit(arms, cues)
 
 
 def test_onnx_equals_torch_and_step_equals_batch(tmp_path, seq):
@@ -692,5 +776,21 @@ def test_ensemble_of_runs_is_the_mean_of_its_members(tmp_path, tiny_dataset):
     assert res.metrics["val"]["net"]["rot_deg"]["all"]["mean"] is not None
     with pytest.raises(InputError, match="at least 2"):
         ensemble_orient(runs[:1], tiny_dataset, tmp_path / "one")
+    # --leg-runs: the upper arms from the first group's mean, the thighs from the second's;
+    # then one run in each group is enough.
+    cfg = OrientTrainConfig(epochs=2, batch_size=32, warmup_steps=2, window_fraction=0.5,
+                            seed=2, net=OrientNetConfig(arch="mlp", d_model=16, n_layers=1))
+    train_orient(tiny_dataset, tmp_path / "mlp", cfg, command="pytest mlp")
+    legs = OrientationNetwork.from_file(tmp_path / "mlp" / "orient_net.onnx")
+    res2 = ensemble_orient(runs, tiny_dataset, tmp_path / "split", command="pytest split",
+                           leg_runs=[tmp_path / "mlp"])
+    got = OrientationNetwork.from_file(res2.onnx_path).predict_root(w)
+    assert np.abs(got[:, :18] - mean[:, :18]).max() < 1e-4
+    assert np.abs(got[:, 18:] - legs.predict_root(w)[:, 18:]).max() < 1e-4
+    card2 = res2.card_path.read_text()
+    assert "thighs from 1" in card2 and "| thighs |" in card2 and "pytest mlp" in card2
+    one = ensemble_orient(runs[:1], tiny_dataset, tmp_path / "split1", leg_runs=[tmp_path / "mlp"])
+    got1 = OrientationNetwork.from_file(one.onnx_path).predict_root(w)
+    assert np.abs(got1[:, :18] - members[0].predict_root(w)[:, :18]).max() < 1e-4
     with pytest.raises(InputError, match=r"config\.json"):
         ensemble_orient([runs[0], tmp_path / "nothing"], tiny_dataset, tmp_path / "bad")

@@ -541,6 +541,11 @@ def build_parser() -> argparse.ArgumentParser:
     to.add_argument("--seed", type=int, default=0)
     to.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time")
     to.add_argument("--threads", type=int, default=1, help="torch threads (1 on a shared CPU)")
+    to.add_argument("--arch", choices=["transformer", "mlp"], default="transformer",
+                    help="the paper's Transformer, or an MLP over the flattened window "
+                         "(--d-model wide, --layers hidden layers; egovip option)")
+    to.add_argument("--mlp-stride", type=int, default=2,
+                    help="mlp: read every n-th frame of the window, back from the last")
     to.add_argument("--d-model", type=int, default=64)
     to.add_argument("--layers", type=int, default=2)
     to.add_argument("--heads", type=int, default=4)
@@ -548,6 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
     to.add_argument("--window", type=int, default=20,
                     help="frames per input window (the paper's n = 20)")
     to.add_argument("--skip", choices=["visual", "lower", "none"], default="visual")
+    to.add_argument("--bone-weights", default=None, metavar="A,B,C,D",
+                    help="weights of l_upper_arm, r_upper_arm, l_thigh, r_thigh in the loss "
+                         "and in choosing best.pt (default all 1; 0,0,1,1: thighs only)")
     to.add_argument("--dir-weight", type=float, default=1.0,
                     help="weight of eq. 13's direction term (the paper: 1)")
     to.add_argument("--unseen-dir-weight", type=float, default=0.0,
@@ -566,6 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "finished 'train orient' runs")
     te.add_argument("--runs", required=True, nargs="+", metavar="DIR",
                     help="run folders of 'egovip train orient' (their best.pt)")
+    te.add_argument("--leg-runs", nargs="+", metavar="DIR", default=None,
+                    help="take the thighs from the mean of these runs instead (the upper "
+                         "arms from --runs)")
     te.add_argument("--data", required=True, nargs="+", metavar="DIR",
                     help="dataset folders for the val / test evaluation")
     te.add_argument("--out", required=True, metavar="DIR")

@@ -63,8 +63,14 @@ ONNX_FORMAT = "egovip-orient-net/1"
 class OrientNetConfig:
     """Layer sizes of the Transformer (saved with every checkpoint and ONNX file)."""
 
+    arch: str = "transformer"
+    """``transformer`` (paper figure 9) or ``mlp`` (egovip option: the window's frames, every
+    ``mlp_stride``-th back from the last, flattened into a plain multi-layer perceptron of
+    ``n_layers`` hidden layers ``d_model`` wide; :class:`OrientMLP`)."""
+    mlp_stride: int = 2
+    """``mlp`` only: every how many frames of the window the MLP reads (1: all of them)."""
     d_model: int = 64
-    """Width of the embedding and of every encoder layer."""
+    """Width of the embedding and of every encoder layer (``mlp``: of every hidden layer)."""
     n_heads: int = 4
     """Attention heads per layer."""
     n_layers: int = 2
@@ -89,12 +95,17 @@ class OrientNetConfig:
     def __post_init__(self) -> None:
         if self.skip not in SKIPS:
             raise InputError("skip", f"must be one of {', '.join(SKIPS)}, got {self.skip!r}")
+        if self.arch not in ARCHS:
+            raise InputError("arch", f"must be one of {', '.join(ARCHS)}, got {self.arch!r}")
+        if self.mlp_stride < 1 or self.n_layers < 1 or self.d_model < 1:
+            raise InputError("OrientNetConfig", "mlp_stride, n_layers and d_model must be >= 1")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 SKIPS = ("visual", "lower", "none")
+ARCHS = ("transformer", "mlp")
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -187,6 +198,64 @@ class OrientTransformer(nn.Module):
         return y
 
 
+class OrientMLP(nn.Module):
+    """f: x (B, n, 72|77) -> y (B, 36) as :class:`OrientTransformer`, by a plain MLP (egovip
+    option ``OrientNetConfig.arch = "mlp"``).
+
+    The frames ``n - 1, n - 1 - s, ...`` (s = ``mlp_stride``; the last one always) of the
+    standardised window are flattened and go through ``n_layers`` blocks ``Linear -> GELU ->
+    dropout`` of width ``d_model``, then a linear head; the skip and the head's initialisation
+    are the Transformer's. Measured on clean inputs (benchmarks/thigh_bound.py), an MLP of
+    this shape told the thighs better than the shipped Transformer (docs/orient_net.md)."""
+
+    def __init__(
+        self,
+        config: OrientNetConfig | None = None,
+        feature_mean: np.ndarray | None = None,
+        feature_std: np.ndarray | None = None,
+        output_mean: np.ndarray | None = None,
+    ):
+        super().__init__()
+        self.config = cfg = config or OrientNetConfig(arch="mlp")
+
+        def buf(v, default):
+            return torch.as_tensor(default if v is None else v, dtype=torch.float32).clone()
+
+        nf = cfg.n_features
+        self.register_buffer("feature_mean", buf(feature_mean, np.zeros(nf)))
+        self.register_buffer("feature_std", buf(feature_std, np.ones(nf)))
+        frames = torch.arange(cfg.window - 1, -1, -cfg.mlp_stride)
+        self.register_buffer("frames", frames)
+        layers: list[nn.Module] = []
+        width_in = len(frames) * nf
+        for _ in range(cfg.n_layers):
+            layers += [nn.Linear(width_in, cfg.d_model), nn.GELU(), nn.Dropout(cfg.dropout)]
+            width_in = cfg.d_model
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Linear(cfg.d_model, N_OUTPUTS)
+        with torch.no_grad():  # start near the mean target (or the mean correction)
+            self.head.weight.mul_(0.1)
+            if output_mean is not None:
+                self.head.bias.copy_(torch.as_tensor(output_mean, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[1] != self.config.window:
+            raise InputError("OrientMLP", f"takes windows of {self.config.window} frames, got "
+                             f"{x.shape[1]}")
+        h = ((x - self.feature_mean) / self.feature_std).index_select(1, self.frames)
+        y = self.head(self.body(h.flatten(1)))
+        if self.config.skip == "lower":
+            y = y + x[:, -1, :N_OUTPUTS]
+        elif self.config.skip == "visual":
+            y = y + visual_skip(x[:, -1])
+        return y
+
+
+def build_orient_model(config: OrientNetConfig, **stats) -> OrientTransformer | OrientMLP:
+    """The network of ``config.arch`` (``stats``: feature_mean, feature_std, output_mean)."""
+    return (OrientMLP if config.arch == "mlp" else OrientTransformer)(config, **stats)
+
+
 def output_directions(y: torch.Tensor) -> torch.Tensor:
     """d(R) = R[:, 1] (eq. 2) of each 9-block of y (..., 36), normalised: (..., 4, 3)."""
     d = y.reshape(*y.shape[:-1], 4, 9)[..., torch.as_tensor(DIR_IDX)]
@@ -205,6 +274,7 @@ class OrientLoss:
 def orient_loss(
     y: torch.Tensor, y_gt: torch.Tensor, seen: torch.Tensor, dir_weight: float = 1.0,
     eps: float = 1e-6, unseen_dir_weight: float = 0.0,
+    bone_weights: torch.Tensor | None = None,
 ) -> OrientLoss:
     """Eq. 13: ``||y - y_gt||^2 + sum_i v_i acos(d(R_i^o) . d_i^gt)`` averaged over the batch.
 
@@ -213,10 +283,14 @@ def orient_loss(
     acos keeps a finite gradient when the directions agree exactly. ``unseen_dir_weight``
     (egovip option, 0 = the paper) also weights the direction term of unseen bones,
     ``v_i + w (1 - v_i)``: the bone direction is what places the elbows and knees.
+    ``bone_weights`` (4,) (egovip option, None = all 1) weights both terms per upper bone, so a
+    network trained only for its thighs (``--bone-weights 0,0,1,1``) spends itself on them.
     """
-    mse = ((y - y_gt) ** 2).sum(-1).mean()
+    w_bone = torch.ones(4, dtype=y.dtype) if bone_weights is None else bone_weights
+    sq = ((y - y_gt) ** 2).reshape(*y.shape[:-1], 4, 9).sum(-1)
+    mse = (w_bone * sq).sum(-1).mean()
     cos = (output_directions(y) * output_directions(y_gt)).sum(-1).clamp(-1 + eps, 1 - eps)
-    weight = seen + unseen_dir_weight * (1.0 - seen)
+    weight = (seen + unseen_dir_weight * (1.0 - seen)) * w_bone
     direction = (weight * torch.acos(cos)).sum(-1).mean()
     return OrientLoss(total=mse + dir_weight * direction, mse=mse, direction=direction)
 
@@ -227,7 +301,7 @@ class OrientEnsemble(nn.Module):
     before the SVD projection is the chordal mean of the members' rotations: independent
     training runs err differently, so the mean errs less (docs/orient_net.md, measured)."""
 
-    def __init__(self, members: Sequence[OrientTransformer]):
+    def __init__(self, members: Sequence[OrientTransformer | OrientMLP]):
         super().__init__()
         members = list(members)
         if not members:
@@ -244,10 +318,38 @@ class OrientEnsemble(nn.Module):
         return torch.stack([m(x) for m in self.members]).mean(0)
 
 
+#: Output columns of the upper arms and of the thighs (blocks of 9 in ``UPPER_BONES`` order).
+ARM_OUTPUTS = [9 * i + k for i, b in enumerate(UPPER_BONES) if "arm" in b for k in range(9)]
+THIGH_OUTPUTS = [9 * i + k for i, b in enumerate(UPPER_BONES) if "thigh" in b for k in range(9)]
+
+
+class OrientLimbSplit(nn.Module):
+    """The upper arms from one network and the thighs from another, as one network (egovip
+    addition; ``egovip train orient-ensemble --leg-runs``). Both read the same window; the
+    output is the arms' network's 36 values with the thighs' blocks replaced. Measured on the
+    validation captures, MLP thighs and Transformer arms beat either network alone
+    (docs/orient_net.md)."""
+
+    def __init__(self, arms: nn.Module, legs: nn.Module):
+        super().__init__()
+        a, b = arms.config, legs.config
+        if (a.window, a.n_features) != (b.window, b.n_features):
+            raise InputError("OrientLimbSplit", "the arms' and the legs' networks differ in window "
+                             f"or features: {a.window} x {a.n_features} vs {b.window} x "
+                             f"{b.n_features}")
+        self.arms, self.legs = arms, legs
+        self.config = a
+        self.register_buffer("thigh_mask", torch.zeros(N_OUTPUTS))
+        self.thigh_mask[THIGH_OUTPUTS] = 1.0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.arms(x) * (1.0 - self.thigh_mask) + self.legs(x) * self.thigh_mask
+
+
 # ----------------------------------------------------------------------------- ONNX
 
 
-def export_onnx(model: OrientTransformer | OrientEnsemble, path: str | Path,
+def export_onnx(model: nn.Module, path: str | Path,
                 metadata: dict | None = None) -> Path:
     """Write ``model`` as ONNX (opset 17): input ``x`` (B, n, 72) float32, output ``y`` (B, 36);
     the config, fps and layout go into the metadata (``OrientationNetwork.from_file`` reads it)."""

@@ -48,8 +48,11 @@ from egovip.fusion.orient_data import (
 from egovip.fusion.orient_net import (
     OrientationNetwork,
     OrientEnsemble,
+    OrientLimbSplit,
+    OrientMLP,
     OrientNetConfig,
     OrientTransformer,
+    build_orient_model,
     export_onnx,
     orient_loss,
     visual_skip,
@@ -78,6 +81,10 @@ class OrientTrainConfig:
     unseen_dir_weight: float = 0.0
     """egovip option (0: the paper): the direction term also for bones not seen, with this
     weight relative to the seen ones (``orient_loss``)."""
+    bone_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    """egovip option: weight of each upper bone (``UPPER_BONES`` order) in the loss and in the
+    choice of ``best.pt`` (the weighted mean of the per-bone errors); ``0, 0, 1, 1`` trains a
+    thighs-only network for ``orient-ensemble --leg-runs``."""
     seed: int = 0
     max_minutes: float | None = None
     """Stop after the epoch that exceeds this much training time (summed over resumes)."""
@@ -94,12 +101,21 @@ class OrientTrainConfig:
     net: OrientNetConfig = field(default_factory=OrientNetConfig)
     augment: OrientAugmentConfig = field(default_factory=OrientAugmentConfig)
 
+    def __post_init__(self) -> None:
+        w = tuple(float(v) for v in self.bone_weights)
+        if len(w) != 4 or not all(np.isfinite(v) and v >= 0 for v in w) or sum(w) <= 0:
+            raise InputError("bone_weights", "must be 4 finite numbers >= 0, not all 0, got "
+                             f"{list(self.bone_weights)}")
+        self.bone_weights = w
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> OrientTrainConfig:
         d = dict(d)
+        if "bone_weights" in d:
+            d["bone_weights"] = tuple(d["bone_weights"])
         net = OrientNetConfig(**d.pop("net", {}))
         aug = dict(d.pop("augment", {}))
         for k in ("dir_noise_deg", "speed_range"):
@@ -173,7 +189,7 @@ def evaluate_orient(predict, dataset: OrientWindowDataset, batch: int = 1024) ->
     }
 
 
-def _torch_predict(model: OrientTransformer):
+def _torch_predict(model: OrientTransformer | OrientMLP):
     def predict(x: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             return model(torch.from_numpy(x)).numpy()
@@ -337,7 +353,7 @@ def train_orient(
 
     ckpt_path, best_path = out / "last.pt", out / "best.pt"
     state = torch.load(ckpt_path, weights_only=False) if cfg.resume and ckpt_path.exists() else None
-    if state is not None and state["config"]["net"] != cfg.net.to_dict():
+    if state is not None and OrientNetConfig(**state["config"]["net"]) != cfg.net:
         raise InputError(ckpt_path, f"was trained with network {state['config']['net']}, not "
                          f"{cfg.net.to_dict()}; use another --out or --no-resume")
     if state is None:
@@ -346,11 +362,12 @@ def train_orient(
         stats = {"feature_mean": mean, "feature_std": std, "output_mean": y0.mean(0)}
     else:
         stats = state["stats"]
-    model = OrientTransformer(cfg.net, **stats)
+    model = build_orient_model(cfg.net, **stats)
     if not 0.0 < cfg.window_fraction <= 1.0:
         raise InputError("window_fraction", f"must be in (0, 1], got {cfg.window_fraction}")
     n_per_epoch = max(1, round(cfg.window_fraction * len(train_ds)))
     steps_per_epoch = math.ceil(n_per_epoch / cfg.batch_size)
+    w_bone = torch.tensor(cfg.bone_weights, dtype=torch.float32)
     run = EpochRun.start(model, cfg, state, steps_per_epoch, out, "deg")
     start_epoch, elapsed = run.start_epoch, run.elapsed
     epoch = start_epoch
@@ -370,7 +387,7 @@ def train_orient(
         for k in bar:
             b = train_ds.get_batch(order[k * cfg.batch_size : (k + 1) * cfg.batch_size])
             loss = orient_loss(model(b.x), b.y, b.seen, cfg.dir_weight,
-                               unseen_dir_weight=cfg.unseen_dir_weight)
+                               unseen_dir_weight=cfg.unseen_dir_weight, bone_weights=w_bone)
             run.optimize(model, loss.total, cfg.grad_clip)
             sums += [loss.total.item(), loss.mse.item(), loss.direction.item()]
             bar.set_postfix(loss=f"{sums[0] / (k + 1):.4f}")
@@ -379,7 +396,10 @@ def train_orient(
         model.eval()
         val_loss = _val_loss(model, val_ds, cfg.dir_weight)
         metrics = evaluate_orient(_torch_predict(model), val_ds)
-        rot = metrics["net"]["rot_deg"]["all"]["mean"]
+        rot = score = metrics["net"]["rot_deg"]["all"]["mean"]
+        if cfg.bone_weights != (1.0, 1.0, 1.0, 1.0):  # choose best.pt by the weighted bones
+            per = metrics["net"]["per_bone_rot_deg"]
+            score = float(np.average([per[b] for b in UPPER_BONES], weights=cfg.bone_weights))
         elapsed += time.perf_counter() - t0
         run.elapsed = elapsed
         row = {"epoch": epoch + 1, "step": (epoch + 1) * steps_per_epoch,
@@ -389,7 +409,9 @@ def train_orient(
                "elapsed_s": elapsed}
         log.info("epoch %d: train %.4f, %s loss %.4f, upper-bone error %.2f deg (dir %.2f)",
                  epoch + 1, train_loss[0], val_split, val_loss, rot, row["val_dir_deg"])
-        run.end_epoch(out, model, cfg, stats, epoch, row, rot, {"val_rot_deg": rot})
+        if score != rot:
+            row["val_score_deg"] = score
+        run.end_epoch(out, model, cfg, stats, epoch, row, score, {"val_rot_deg": rot})
     else:
         epoch = max(cfg.epochs, start_epoch)
     if not best_path.exists():
@@ -403,7 +425,7 @@ def train_orient(
                    {val_split: val_ds}, train_seqs)
 
 
-def _val_loss(model: OrientTransformer, ds: OrientWindowDataset, dir_weight: float) -> float:
+def _val_loss(model: OrientTransformer | OrientMLP, ds: OrientWindowDataset, dir_weight: float) -> float:
     total, n = 0.0, 0
     with torch.no_grad():
         for i in range(0, len(ds), 1024):
@@ -568,7 +590,7 @@ def write_model_card(out: Path, cfg, data_dir: list[Path], command: str, epochs_
 # ----------------------------------------------------------------------------- ensembles
 
 
-def _load_member(run: Path) -> tuple[OrientTransformer, OrientTrainConfig, dict]:
+def _load_member(run: Path) -> tuple[OrientTransformer | OrientMLP, OrientTrainConfig, dict]:
     """The best model of a finished ``train_orient`` run folder, its config and its card."""
     run = Path(run)
     cfg_d = load_json(run / "config.json", "orientation run config (a train orient --out folder)")
@@ -580,7 +602,7 @@ def _load_member(run: Path) -> tuple[OrientTransformer, OrientTrainConfig, dict]
     if not best.is_file():
         raise InputError(best, "not found (the run has not finished an epoch)")
     state = torch.load(best, weights_only=False)
-    model = OrientTransformer(cfg.net)
+    model = build_orient_model(cfg.net)
     model.load_state_dict(state["model"])
     card_path = run / "orient_net.json"
     card = load_json(card_path, "member model card") if card_path.is_file() else {}
@@ -588,19 +610,28 @@ def _load_member(run: Path) -> tuple[OrientTransformer, OrientTrainConfig, dict]
 
 
 def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
-                    command: str = "") -> OrientTrainResult:
+                    command: str = "", leg_runs: Sequence[str | Path] = ()) -> OrientTrainResult:
     """One ONNX network averaging the best models of several finished runs (``OrientEnsemble``),
     evaluated like a single run on val and test of ``data_dir``, with a model card that lists
-    every member's command, seed, time and score."""
-    if len(runs) < 2:
-        raise InputError("--runs", f"an ensemble needs at least 2 runs, got {len(runs)}")
-    members = [_load_member(r) for r in runs]
+    every member's command, seed, time and score. With ``leg_runs`` the thighs come from the
+    mean of those runs instead and the upper arms from the mean of ``runs``
+    (``OrientLimbSplit``; then one run in each group is enough)."""
+    runs, leg_runs = list(runs), list(leg_runs)
+    if len(runs) + len(leg_runs) < 2 or not runs:
+        raise InputError("--runs", f"an ensemble needs at least 2 runs, got {len(runs)}"
+                         + (f" and {len(leg_runs)} --leg-runs" if leg_runs else ""))
+    members = [_load_member(r) for r in runs + leg_runs]
     cfg0 = members[0][1]
-    for (_, c, _), r in zip(members[1:], runs[1:]):
+    for (_, c, _), r in zip(members[1:], (runs + leg_runs)[1:]):
         if c.net.n_features != cfg0.net.n_features or c.net.window != cfg0.net.window:
             raise InputError(r, f"takes {c.net.n_features} features x {c.net.window} frames, "
                              f"the first run {cfg0.net.n_features} x {cfg0.net.window}")
-    model = OrientEnsemble([m for m, _, _ in members]).eval()
+    arms = OrientEnsemble([m for m, _, _ in members[: len(runs)]])
+    if leg_runs:
+        model = OrientLimbSplit(arms, OrientEnsemble([m for m, _, _ in members[len(runs):]]))
+    else:
+        model = arms
+    model = model.eval()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dirs = _data_dirs(data_dir)
@@ -609,11 +640,12 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
         raise InputError(data_dir, "no val or test sequences to evaluate the ensemble on")
     onnx_path, diff, metrics, latency = _export_and_evaluate(model, out, {
         "fps": next(iter(eval_sets.values())).fps, "members": len(members),
-        "seed": ",".join(str(c.seed) for _, c, _ in members)}, eval_sets)
+        "leg_members": len(leg_runs), "seed": ",".join(str(c.seed) for _, c, _ in members)}, eval_sets)
     rows = []
-    for r, (_, c, card) in zip(runs, members):
+    for k, (r, (_, c, card)) in enumerate(zip(runs + leg_runs, members)):
         val = card.get("metrics", {}).get("val", {}).get("net", {}).get("rot_deg", {})
-        rows.append({"run": str(r), "command": card.get("command"), "seed": c.seed,
+        limbs = "all" if not leg_runs else ("upper arms" if k < len(runs) else "thighs")
+        rows.append({"run": str(r), "limbs": limbs, "command": card.get("command"), "seed": c.seed,
                      "train_seconds": card.get("train_seconds"),
                      "best_epoch": card.get("best_epoch"),
                      "val_rot_deg": val.get("all", {}).get("mean"), "config": c.to_dict()})
@@ -626,11 +658,14 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
            "train_seconds": float(sum(r["train_seconds"] or 0.0 for r in rows))}
     (out / "orient_net.json").write_text(json.dumps(doc, indent=2))
     lines = [
-        "# Orientation network: an ensemble of " + str(len(rows)) + " runs (paper 4.5)", "",
+        "# Orientation network: an ensemble of " + str(len(rows)) + " runs (paper 4.5)"
+        + (f": upper arms from {len(runs)}, thighs from {len(leg_runs)}" if leg_runs else ""), "",
         f"`{ONNX_NAME}`: input `x` (B, {cfg0.net.window}, {cfg0.net.n_features}) raw eq. 12 "
         "features" + (" and the 5 body cues" if cfg0.net.body_cues else "")
         + ", output `y` (B, 36) upper-bone rotations in the root frame, the mean of the "
-        "members' raw outputs (docs/orient_net.md).", "",
+        "members' raw outputs" + (" (the upper arms' blocks from the first group, the thighs' "
+                                  "from the second)" if leg_runs else "")
+        + " (docs/orient_net.md).", "",
         f"- Command: `{command}`",
         f"- Written {doc['written']}; {params} parameters in all; training time "
         f"{doc['train_seconds'] / 60:.1f} min summed over the members (CPU, 1 thread each)",
@@ -638,10 +673,11 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
         "(ONNX Runtime, 1 thread, median)",
         f"- Evaluated on {', '.join('`' + r['dir'] + '`' for r in data['dirs'])} with the "
         "first member's input corruption", "",
-        "| member | seed | best epoch | train min | val rot (deg) | command |", "|---|---|---|---|---|---|"]
+        "| member | used for | seed | best epoch | train min | val rot (deg) | command |",
+        "|---|---|---|---|---|---|---|"]
     for r in rows:
         mins = "-" if r["train_seconds"] is None else f"{r['train_seconds'] / 60:.1f}"
-        lines.append(f"| `{r['run']}` | {r['seed']} | {r['best_epoch']} | {mins} | "
+        lines.append(f"| `{r['run']}` | {r['limbs']} | {r['seed']} | {r['best_epoch']} | {mins} | "
                      f"{_fmt(r['val_rot_deg'])} | `{r['command']}` |")
     if data.get("bandai"):
         lines += ["", "- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
@@ -657,10 +693,13 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
 
 def cli_ensemble_orient(args) -> int:
     """Handler of ``egovip train orient-ensemble``."""
+    leg_runs = list(getattr(args, "leg_runs", None) or [])
     command = "egovip train orient-ensemble " + " ".join(
-        ["--runs", *map(shlex.quote, args.runs), "--data", *map(shlex.quote, args.data),
-         "--out", shlex.quote(args.out)])
-    res = ensemble_orient(args.runs, [Path(d) for d in args.data], Path(args.out), command)
+        ["--runs", *map(shlex.quote, args.runs)]
+        + (["--leg-runs", *map(shlex.quote, leg_runs)] if leg_runs else [])
+        + ["--data", *map(shlex.quote, args.data), "--out", shlex.quote(args.out)])
+    res = ensemble_orient(args.runs, [Path(d) for d in args.data], Path(args.out), command,
+                          leg_runs=leg_runs)
     m = res.metrics.get("test") or next(iter(res.metrics.values()))
     sys.stdout.write(f"wrote {res.onnx_path} and {res.card_path}: upper-bone error "
                      f"{m['net']['rot_deg']['all']['mean']:.2f} deg\n")
@@ -701,12 +740,28 @@ def load_augment_config(path: str | Path) -> OrientAugmentConfig:
         raise InputError(str(path), str(e)) from None
 
 
+def _bone_weights(text: str | None) -> tuple[float, float, float, float]:
+    """``--bone-weights 0,0,1,1`` -> (0, 0, 1, 1); None -> all 1."""
+    if text is None:
+        return (1.0, 1.0, 1.0, 1.0)
+    try:
+        w = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        w = ()
+    if len(w) != 4:
+        raise InputError("--bone-weights", "must be 4 comma-separated numbers (l_upper_arm, "
+                         f"r_upper_arm, l_thigh, r_thigh), got {text!r}")
+    return w
+
+
 def cli_train_orient(args) -> int:
     """Handler of ``egovip train orient`` (argparse namespace; see docs/orient_net.md)."""
     window = int(getattr(args, "window", WINDOW))
     if window < 1:
         raise InputError("--window", f"must be at least 1 frame, got {window}")
-    net = OrientNetConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
+    net = OrientNetConfig(arch=getattr(args, "arch", "transformer"),
+                          mlp_stride=int(getattr(args, "mlp_stride", 2)),
+                          d_model=args.d_model, n_layers=args.layers, n_heads=args.heads,
                           d_ff=args.d_ff, skip=args.skip, window=window,
                           body_cues=bool(getattr(args, "body_cues", False)))
     augment = OrientAugmentConfig()
@@ -717,6 +772,7 @@ def cli_train_orient(args) -> int:
                             resume=not args.no_resume, threads=args.threads, net=net,
                             augment=augment,
                             dir_weight=float(getattr(args, "dir_weight", 1.0)),
+                            bone_weights=_bone_weights(getattr(args, "bone_weights", None)),
                             unseen_dir_weight=float(getattr(args, "unseen_dir_weight", 0.0)))
     if not (np.isfinite(cfg.dir_weight) and cfg.dir_weight >= 0):
         raise InputError("--dir-weight", f"must be a finite number >= 0, got {cfg.dir_weight}")
