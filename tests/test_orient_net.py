@@ -539,6 +539,18 @@ def test_limb_split_takes_the_arms_from_one_network_and_the_thighs_from_the_othe
     cues = OrientMLP(OrientNetConfig(arch="mlp", d_model=16, n_layers=1, body_cues=True))
     with pytest.raises(InputError, match="differ in window or features"):
         OrientLimbSplit(arms, cues)
+    # The same split made from the two exported files (ONNX level) is the same network.
+    from egovip.fusion.orient_net import compose_limb_split_onnx
+
+    pa, pl = export_onnx(arms, tmp_path / "a.onnx"), export_onnx(legs, tmp_path / "l.onnx")
+    composed = OrientationNetwork.from_file(compose_limb_split_onnx(pa, pl, tmp_path / "c.onnx"))
+    assert np.abs(composed.predict_root(w.numpy()) - ys).max() < 1e-5
+    with pytest.raises(InputError, match="n_features"):
+        compose_limb_split_onnx(pa, export_onnx(cues.eval(), tmp_path / "cues.onnx"),
+                                tmp_path / "bad.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not onnx")
+    with pytest.raises(InputError, match="not a loadable ONNX model"):
+        compose_limb_split_onnx(pa, tmp_path / "junk.onnx", tmp_path / "bad.onnx")
 
 
 def test_onnx_equals_torch_and_step_equals_batch(tmp_path, seq):
@@ -792,5 +804,26 @@ def test_ensemble_of_runs_is_the_mean_of_its_members(tmp_path, tiny_dataset):
     one = ensemble_orient(runs[:1], tiny_dataset, tmp_path / "split1", leg_runs=[tmp_path / "mlp"])
     got1 = OrientationNetwork.from_file(one.onnx_path).predict_root(w)
     assert np.abs(got1[:, :18] - members[0].predict_root(w)[:, :18]).max() < 1e-4
+    # --arms-onnx: the upper arms of an exported file (here the ensemble), the thighs of runs,
+    # composed at the ONNX level; through the command line, with its one-line errors.
+    from egovip.cli import main as cli_main
+
+    out = tmp_path / "composed"
+    assert cli_main(["train", "orient-ensemble", "--arms-onnx", str(res.onnx_path), "--leg-runs",
+                     str(runs[1]), str(tmp_path / "mlp"), "--data", str(tiny_dataset),
+                     "--out", str(out)]) == 0
+    comp = OrientationNetwork.from_file(out / "orient_net.onnx").predict_root(w)
+    legs2 = OrientationNetwork.from_file(out / "legs" / "orient_net.onnx").predict_root(w)
+    np.testing.assert_array_equal(comp[:, :18], ens.predict_root(w)[:, :18])
+    np.testing.assert_array_equal(comp[:, 18:], legs2[:, 18:])
+    two = np.mean([members[1].predict_root(w), legs.predict_root(w)], axis=0)
+    assert np.abs(legs2[:, 18:] - two[:, 18:]).max() < 1e-4
+    card3 = (out / "orient_net.md").read_text()
+    assert "--arms-onnx" in card3 and "pytest ensemble" in card3 and "pytest mlp" in card3
+    assert cli_main(["train", "orient-ensemble", "--data", str(tiny_dataset), "--out",
+                     str(tmp_path / "x")]) == 2
+    assert cli_main(["train", "orient-ensemble", "--arms-onnx", str(tmp_path / "none.onnx"),
+                     "--leg-runs", str(runs[1]), "--data", str(tiny_dataset), "--out",
+                     str(tmp_path / "y")]) == 2
     with pytest.raises(InputError, match=r"config\.json"):
         ensemble_orient([runs[0], tmp_path / "nothing"], tiny_dataset, tmp_path / "bad")

@@ -572,8 +572,11 @@ def build_parser() -> argparse.ArgumentParser:
     to.set_defaults(func=_cmd_train_orient)
     te = trsub.add_parser("orient-ensemble", help="one orientation network averaging several "
                                                   "finished 'train orient' runs")
-    te.add_argument("--runs", required=True, nargs="+", metavar="DIR",
+    te.add_argument("--runs", nargs="+", metavar="DIR", default=None,
                     help="run folders of 'egovip train orient' (their best.pt)")
+    te.add_argument("--arms-onnx", default=None, metavar="FILE.onnx",
+                    help="instead of --runs: take the upper arms from this exported network "
+                         "(with --leg-runs for the thighs)")
     te.add_argument("--leg-runs", nargs="+", metavar="DIR", default=None,
                     help="take the thighs from the mean of these runs instead (the upper "
                          "arms from --runs)")

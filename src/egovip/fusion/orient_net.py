@@ -382,6 +382,66 @@ def export_onnx(model: nn.Module, path: str | Path,
     return path
 
 
+def compose_limb_split_onnx(arms_path: str | Path, legs_path: str | Path, path: str | Path,
+                            metadata: dict | None = None) -> Path:
+    """One ONNX file from two exported orientation networks: the upper arms' outputs of
+    ``arms_path``, the thighs' of ``legs_path`` (``OrientLimbSplit`` at the ONNX level, for
+    an arms network whose training runs are gone but whose file and card ship). Both graphs
+    read the same input ``x``; their node and tensor names are prefixed ``arms/`` and
+    ``legs/``. The metadata is the arms file's (window, fps, features), updated by
+    ``metadata``."""
+    import onnx
+    from onnx import compose, helper, numpy_helper
+
+    models = []
+    for p, prefix in ((arms_path, "arms/"), (legs_path, "legs/")):
+        p = require_file(p, "orientation network")
+        try:
+            m = onnx.load(str(p))
+        except Exception as e:
+            raise InputError(p, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+        meta = {q.key: q.value for q in m.metadata_props}
+        if meta.get("format") != ONNX_FORMAT:
+            raise InputError(p, f"not an egovip orientation network (format {meta.get('format')!r})")
+        models.append((compose.add_prefix(m, prefix), meta, prefix))
+    (a, meta_a, _), (_, meta_b, _) = models
+    for key in ("window", "n_features"):
+        if meta_a.get(key) != meta_b.get(key):
+            raise InputError(legs_path, f"its {key} is {meta_b.get(key)}, the arms network's "
+                             f"{meta_a.get(key)}: they must read the same windows")
+    nodes, inits = [], []
+    for m, _, prefix in models:
+        for n in m.graph.node:
+            n.input[:] = ["x" if name == prefix + "x" else name for name in n.input]
+        nodes += list(m.graph.node)
+        inits += list(m.graph.initializer)
+    mask = np.zeros(N_OUTPUTS, np.float32)
+    mask[THIGH_OUTPUTS] = 1.0
+    inits += [numpy_helper.from_array(mask, "split/thigh_mask"),
+              numpy_helper.from_array(1.0 - mask, "split/arm_mask")]
+    nodes += [helper.make_node("Mul", ["arms/y", "split/arm_mask"], ["split/arms"]),
+              helper.make_node("Mul", ["legs/y", "split/thigh_mask"], ["split/legs"]),
+              helper.make_node("Add", ["split/arms", "split/legs"], ["y"])]
+    x_in = a.graph.input[0]
+    x_in.name = "x"
+    y_out = a.graph.output[0]
+    y_out.name = "y"
+    graph = helper.make_graph(nodes, "orient_limb_split", [x_in], [y_out], inits)
+    model = helper.make_model(graph, opset_imports=list(a.opset_import),
+                              ir_version=a.ir_version)
+    meta = dict(meta_a)
+    meta.update({"limbs": "upper arms from the first network, thighs from the second",
+                 "legs_config": meta_b.get("config", "")})
+    meta.update({k: str(v) for k, v in (metadata or {}).items()})
+    for k, v in meta.items():
+        model.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(model)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(path))
+    return path
+
+
 class OrientationNetwork:
     """Online upper-bone orientations from an exported network (ONNX Runtime, CPU).
 

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from egovip import geometry as geo
-from egovip.errors import InputError, load_json
+from egovip.errors import InputError, load_json, require_file
 from egovip.fusion.orient_data import (
     ROT,
     UPPER_BONES,
@@ -46,6 +46,8 @@ from egovip.fusion.orient_data import (
     load_split,
 )
 from egovip.fusion.orient_net import (
+    ARM_OUTPUTS,
+    THIGH_OUTPUTS,
     OrientationNetwork,
     OrientEnsemble,
     OrientLimbSplit,
@@ -53,6 +55,7 @@ from egovip.fusion.orient_net import (
     OrientNetConfig,
     OrientTransformer,
     build_orient_model,
+    compose_limb_split_onnx,
     export_onnx,
     orient_loss,
     visual_skip,
@@ -691,15 +694,130 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
                              train_seconds=doc["train_seconds"])
 
 
+def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_dir,
+                   out_dir: str | Path, command: str = "") -> OrientTrainResult:
+    """The upper arms of an exported network file (``arms_onnx``, e.g. the shipped one, whose
+    own card records how it was trained) with the thighs of finished runs (their mean), as one
+    ONNX file (``compose_limb_split_onnx``), evaluated on val and test of ``data_dir``, with a
+    model card naming both parts. The thighs' network is ``out_dir/legs/orient_net.onnx``
+    (its own card beside it; a single run's file when one run is given)."""
+    from egovip.paths import weights_digest
+
+    leg_runs = list(leg_runs)
+    if not leg_runs:
+        raise InputError("--leg-runs", "--arms-onnx needs at least one run for the thighs")
+    arms_onnx = require_file(arms_onnx, "--arms-onnx network")
+    arms_net = OrientationNetwork.from_file(arms_onnx)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if len(leg_runs) >= 2:
+        legs_onnx = ensemble_orient(leg_runs, data_dir, out / "legs",
+                                    command=command + "  # its thighs' part").onnx_path
+    else:
+        legs_onnx = require_file(Path(leg_runs[0]) / ONNX_NAME, "the leg run's network")
+    members = [_load_member(r) for r in leg_runs]
+    cfg0 = members[0][1]
+    if cfg0.net.n_features != arms_net.n_features or cfg0.net.window != arms_net.window:
+        raise InputError(leg_runs[0], f"takes {cfg0.net.n_features} features x "
+                         f"{cfg0.net.window} frames, {arms_onnx} {arms_net.n_features} x "
+                         f"{arms_net.window}")
+    onnx_path = compose_limb_split_onnx(arms_onnx, legs_onnx, out / ONNX_NAME, {
+        "arms": weights_digest(arms_onnx), "legs": weights_digest(legs_onnx),
+        "seed": ",".join(str(c.seed) for _, c, _ in members)})
+    net = OrientationNetwork.from_file(onnx_path)
+    dirs = _data_dirs(data_dir)
+    eval_sets = _eval_sets(dirs, cfg0)
+    if not eval_sets:
+        raise InputError(data_dir, "no val or test sequences to evaluate the network on")
+    legs_net = OrientationNetwork.from_file(legs_onnx)
+    ds0 = next(iter(eval_sets.values()))
+    x, _, _ = ds0.window_arrays(np.arange(min(256, len(ds0))))
+    y = net.predict_root(x)
+    diff = float(max(np.abs(y[:, ARM_OUTPUTS] - arms_net.predict_root(x)[:, ARM_OUTPUTS]).max(),
+                     np.abs(y[:, THIGH_OUTPUTS] - legs_net.predict_root(x)[:, THIGH_OUTPUTS]).max()))
+    if diff > 1e-5:
+        raise RuntimeError(f"{onnx_path} differs from its parts by {diff:.2e} (> 1e-5)")
+    metrics = {}
+    for split, ds in eval_sets.items():
+        metrics[split] = evaluate_orient(net.predict_root, ds)
+        metrics[split]["sequences"] = len(ds.sequences)
+    latency = _onnx_latency_ms(net, x[:, -1])
+    arms_card_path = Path(arms_onnx).with_suffix(".json")
+    arms_card = load_json(arms_card_path, "the arms network's card") if arms_card_path.is_file() else {}
+    rows = []
+    for r, (_, c, card) in zip(leg_runs, members):
+        per = card.get("metrics", {}).get("val", {}).get("net", {}).get("per_bone_rot_deg", {})
+        thighs = [per[b] for b in ("l_thigh", "r_thigh") if b in per]
+        rows.append({"run": str(r), "limbs": "thighs", "command": card.get("command"),
+                     "seed": c.seed, "train_seconds": card.get("train_seconds"),
+                     "best_epoch": card.get("best_epoch"),
+                     "val_thigh_rot_deg": float(np.mean(thighs)) if thighs else None,
+                     "config": c.to_dict()})
+    data = _data_summary(dirs, [])
+    doc = {"model": "egovip orientation network: upper arms of one network, thighs of another "
+                    "(paper 4.5)", "onnx": ONNX_NAME, "command": command,
+           "arms": {"file": str(arms_onnx), "digest": weights_digest(arms_onnx),
+                    "command": arms_card.get("command"), "members": arms_card.get("members")},
+           "legs": {"file": str(legs_onnx), "digest": weights_digest(legs_onnx)},
+           "members": rows, "written": time.strftime("%Y-%m-%d %H:%M:%S %z"), "data": data,
+           "metrics": metrics, "onnx_max_abs_diff": diff, "onnx_step_latency_ms": latency,
+           "train_seconds": float(sum(r["train_seconds"] or 0.0 for r in rows))
+           + float(arms_card.get("train_seconds") or 0.0)}
+    (out / "orient_net.json").write_text(json.dumps(doc, indent=2))
+    lines = [
+        "# Orientation network: upper arms of one network, thighs of another (paper 4.5)", "",
+        f"`{ONNX_NAME}`: input `x` (B, {arms_net.window}, {arms_net.n_features}) raw eq. 12 "
+        "features" + (" and the 5 body cues" if arms_net.body_cues else "")
+        + ", output `y` (B, 36) upper-bone rotations in the root frame: the upper arms' blocks "
+        f"from `{arms_onnx}`, the thighs' from `{legs_onnx}` (docs/orient_net.md).", "",
+        f"- Command: `{command}`",
+        f"- Written {doc['written']}; training time {doc['train_seconds'] / 60:.1f} min summed "
+        "over every member of both parts (CPU, 1 thread each)",
+        f"- Equal to its parts within {diff:.1e}; one `step` takes {latency:.2f} ms (ONNX "
+        "Runtime, 1 thread, median)",
+        f"- Upper arms: `{arms_onnx}` ({doc['arms']['digest']}), made by "
+        f"`{arms_card.get('command')}`; its members:"]
+    for m in arms_card.get("members") or []:
+        lines.append(f"  - seed {m.get('seed')}, best epoch {m.get('best_epoch')}: "
+                     f"`{m.get('command')}`")
+    lines += [f"- Evaluated on {', '.join('`' + r['dir'] + '`' for r in data['dirs'])} with the "
+              "thighs' first member's input corruption", "",
+              "| thighs member | seed | best epoch | train min | val thighs rot (deg) | command |",
+              "|---|---|---|---|---|---|"]
+    for r in rows:
+        mins = "-" if r["train_seconds"] is None else f"{r['train_seconds'] / 60:.1f}"
+        lines.append(f"| `{r['run']}` | {r['seed']} | {r['best_epoch']} | {mins} | "
+                     f"{_fmt(r['val_thigh_rot_deg'])} | `{r['command']}` |")
+    if data.get("bandai"):
+        lines += ["", "- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
+                  "(CC BY-NC 4.0, (c) 2022 Bandai Namco Research Inc.): these weights are "
+                  "for non-commercial use only."]
+    lines += _metric_lines(metrics)
+    card_path = out / "orient_net.md"
+    card_path.write_text("\n".join(lines) + "\n")
+    return OrientTrainResult(onnx_path=onnx_path, card_path=card_path, epochs_done=0,
+                             best_epoch=0, metrics=metrics, onnx_max_abs_diff=diff,
+                             train_seconds=doc["train_seconds"])
+
+
 def cli_ensemble_orient(args) -> int:
     """Handler of ``egovip train orient-ensemble``."""
     leg_runs = list(getattr(args, "leg_runs", None) or [])
+    runs = list(getattr(args, "runs", None) or [])
+    arms_onnx = getattr(args, "arms_onnx", None)
+    if bool(runs) == bool(arms_onnx):
+        raise InputError("orient-ensemble", "give either --runs or --arms-onnx (the upper arms' "
+                         "source)")
     command = "egovip train orient-ensemble " + " ".join(
-        ["--runs", *map(shlex.quote, args.runs)]
+        (["--runs", *map(shlex.quote, runs)] if runs else ["--arms-onnx", shlex.quote(arms_onnx)])
         + (["--leg-runs", *map(shlex.quote, leg_runs)] if leg_runs else [])
         + ["--data", *map(shlex.quote, args.data), "--out", shlex.quote(args.out)])
-    res = ensemble_orient(args.runs, [Path(d) for d in args.data], Path(args.out), command,
-                          leg_runs=leg_runs)
+    if arms_onnx:
+        res = compose_orient(arms_onnx, leg_runs, [Path(d) for d in args.data], Path(args.out),
+                             command)
+    else:
+        res = ensemble_orient(runs, [Path(d) for d in args.data], Path(args.out), command,
+                              leg_runs=leg_runs)
     m = res.metrics.get("test") or next(iter(res.metrics.values()))
     sys.stdout.write(f"wrote {res.onnx_path} and {res.card_path}: upper-bone error "
                      f"{m['net']['rot_deg']['all']['mean']:.2f} deg\n")
