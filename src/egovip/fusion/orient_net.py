@@ -154,6 +154,36 @@ def sinusoidal_positions(n: int, d: int) -> torch.Tensor:
     return pe
 
 
+def _register_stats(module: nn.Module, n_features: int, feature_mean, feature_std) -> None:
+    """The input standardisation buffers ``feature_mean``, ``feature_std`` (n_features,) that
+    every orientation network carries (zeros / ones when not given)."""
+    def buf(v, default):
+        return torch.as_tensor(default if v is None else v, dtype=torch.float32).clone()
+
+    module.register_buffer("feature_mean", buf(feature_mean, np.zeros(n_features)))
+    module.register_buffer("feature_std", buf(feature_std, np.ones(n_features)))
+
+
+def _output_head(width: int, output_mean) -> nn.Linear:
+    """The last layer: small weights and the bias at the mean target (or mean correction), so
+    an untrained network outputs about its skip."""
+    head = nn.Linear(width, N_OUTPUTS)
+    with torch.no_grad():
+        head.weight.mul_(0.1)
+        if output_mean is not None:
+            head.bias.copy_(torch.as_tensor(output_mean, dtype=torch.float32))
+    return head
+
+
+def _add_skip(skip: str, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """y plus the skip of ``OrientNetConfig.skip`` built from the window's last frame."""
+    if skip == "lower":
+        return y + x[:, -1, :N_OUTPUTS]  # the lower bones' R^N, block for block
+    if skip == "visual":
+        return y + visual_skip(x[:, -1])
+    return y
+
+
 class OrientTransformer(nn.Module):
     """f: x (B, n, 72) -> y (B, 36), the last frame's upper bones in the root frame."""
 
@@ -166,13 +196,8 @@ class OrientTransformer(nn.Module):
     ):
         super().__init__()
         self.config = cfg = config or OrientNetConfig()
-
-        def buf(v, default):
-            return torch.as_tensor(default if v is None else v, dtype=torch.float32).clone()
-
         nf = cfg.n_features
-        self.register_buffer("feature_mean", buf(feature_mean, np.zeros(nf)))
-        self.register_buffer("feature_std", buf(feature_std, np.ones(nf)))
+        _register_stats(self, nf, feature_mean, feature_std)
         self.register_buffer("positions", sinusoidal_positions(cfg.window, cfg.d_model))
         self.embed = nn.Linear(nf, cfg.d_model)
         self.drop = nn.Dropout(cfg.dropout)
@@ -180,22 +205,13 @@ class OrientTransformer(nn.Module):
                                            batch_first=True, norm_first=True)
         self.encoder = nn.TransformerEncoder(layer, cfg.n_layers, norm=nn.LayerNorm(cfg.d_model),
                                              enable_nested_tensor=False)
-        self.head = nn.Linear(cfg.d_model, N_OUTPUTS)
-        with torch.no_grad():  # start near the mean target (or the mean correction)
-            self.head.weight.mul_(0.1)
-            if output_mean is not None:
-                self.head.bias.copy_(torch.as_tensor(output_mean, dtype=torch.float32))
+        self.head = _output_head(cfg.d_model, output_mean)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n = x.shape[1]  # x: (B, n, 72), frames oldest first
         h = self.embed((x - self.feature_mean) / self.feature_std) + self.positions[:n]
         h = self.encoder(self.drop(h))  # (B, n, d_model)
-        y = self.head(h[:, -1])  # (B, 36)
-        if self.config.skip == "lower":
-            y = y + x[:, -1, :N_OUTPUTS]  # the lower bones' R^N, block for block
-        elif self.config.skip == "visual":
-            y = y + visual_skip(x[:, -1])
-        return y
+        return _add_skip(self.config.skip, self.head(h[:, -1]), x)  # (B, 36)
 
 
 class OrientMLP(nn.Module):
@@ -217,13 +233,8 @@ class OrientMLP(nn.Module):
     ):
         super().__init__()
         self.config = cfg = config or OrientNetConfig(arch="mlp")
-
-        def buf(v, default):
-            return torch.as_tensor(default if v is None else v, dtype=torch.float32).clone()
-
         nf = cfg.n_features
-        self.register_buffer("feature_mean", buf(feature_mean, np.zeros(nf)))
-        self.register_buffer("feature_std", buf(feature_std, np.ones(nf)))
+        _register_stats(self, nf, feature_mean, feature_std)
         frames = torch.arange(cfg.window - 1, -1, -cfg.mlp_stride)
         self.register_buffer("frames", frames)
         layers: list[nn.Module] = []
@@ -232,23 +243,14 @@ class OrientMLP(nn.Module):
             layers += [nn.Linear(width_in, cfg.d_model), nn.GELU(), nn.Dropout(cfg.dropout)]
             width_in = cfg.d_model
         self.body = nn.Sequential(*layers)
-        self.head = nn.Linear(cfg.d_model, N_OUTPUTS)
-        with torch.no_grad():  # start near the mean target (or the mean correction)
-            self.head.weight.mul_(0.1)
-            if output_mean is not None:
-                self.head.bias.copy_(torch.as_tensor(output_mean, dtype=torch.float32))
+        self.head = _output_head(cfg.d_model, output_mean)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[1] != self.config.window:
             raise InputError("OrientMLP", f"takes windows of {self.config.window} frames, got "
                              f"{x.shape[1]}")
         h = ((x - self.feature_mean) / self.feature_std).index_select(1, self.frames)
-        y = self.head(self.body(h.flatten(1)))
-        if self.config.skip == "lower":
-            y = y + x[:, -1, :N_OUTPUTS]
-        elif self.config.skip == "visual":
-            y = y + visual_skip(x[:, -1])
-        return y
+        return _add_skip(self.config.skip, self.head(self.body(h.flatten(1))), x)
 
 
 def build_orient_model(config: OrientNetConfig, **stats) -> OrientTransformer | OrientMLP:

@@ -467,11 +467,32 @@ def _export_and_evaluate(model, out: Path, metadata: dict, eval_sets: dict):
     if diff > 1e-4:
         raise RuntimeError(f"ONNX export {onnx_path} differs from PyTorch by {diff:.2e} (> 1e-4)")
     log.info("ONNX == PyTorch within %.2e", diff)
+    return onnx_path, diff, _evaluate_onnx(net, eval_sets), _onnx_latency_ms(net, x[:, -1])
+
+
+def _evaluate_onnx(net: OrientationNetwork, eval_sets: dict) -> dict:
+    """``evaluate_orient`` of an exported network on every split of ``eval_sets``."""
     metrics = {}
     for split, ds in eval_sets.items():
         metrics[split] = evaluate_orient(net.predict_root, ds)
         metrics[split]["sequences"] = len(ds.sequences)
-    return onnx_path, diff, metrics, _onnx_latency_ms(net, x[:, -1])
+    return metrics
+
+
+def _licence_lines(data: dict) -> list[str]:
+    """The model card's licence line when Bandai clips were in the data (else none)."""
+    if not data.get("bandai"):
+        return []
+    return ["- Licence: trained on Bandai-Namco-Research-Motiondataset clips (CC BY-NC 4.0, "
+            "(c) 2022 Bandai Namco Research Inc.): these weights are for non-commercial use "
+            "only."]
+
+
+def _write_card_md(out: Path, lines: list[str], metrics: dict) -> Path:
+    """``out/orient_net.md``: the card's lines, then its tables of held-out errors."""
+    path = out / "orient_net.md"
+    path.write_text("\n".join(lines + _metric_lines(metrics)) + "\n")
+    return path
 
 
 def _eval_sets(dirs: list[Path], cfg: OrientTrainConfig, given: dict | None = None) -> dict:
@@ -580,14 +601,7 @@ def write_model_card(out: Path, cfg, data_dir: list[Path], command: str, epochs_
         f"- ONNX == PyTorch within {onnx_diff:.1e}; one `step` takes {latency_ms:.2f} ms "
         "(ONNX Runtime, 1 thread, median)",
     ]
-    if data.get("bandai"):
-        lines.append("- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
-                     "(CC BY-NC 4.0, (c) 2022 Bandai Namco Research Inc.): these weights are "
-                     "for non-commercial use only.")
-    lines += _metric_lines(metrics)
-    path = out / "orient_net.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return _write_card_md(out, lines + _licence_lines(data), metrics)
 
 
 # ----------------------------------------------------------------------------- ensembles
@@ -682,13 +696,7 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
         mins = "-" if r["train_seconds"] is None else f"{r['train_seconds'] / 60:.1f}"
         lines.append(f"| `{r['run']}` | {r['limbs']} | {r['seed']} | {r['best_epoch']} | {mins} | "
                      f"{_fmt(r['val_rot_deg'])} | `{r['command']}` |")
-    if data.get("bandai"):
-        lines += ["", "- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
-                  "(CC BY-NC 4.0, (c) 2022 Bandai Namco Research Inc.): these weights are "
-                  "for non-commercial use only."]
-    lines += _metric_lines(metrics)
-    card_path = out / "orient_net.md"
-    card_path.write_text("\n".join(lines) + "\n")
+    card_path = _write_card_md(out, [*lines, "", *_licence_lines(data)], metrics)
     return OrientTrainResult(onnx_path=onnx_path, card_path=card_path, epochs_done=0,
                              best_epoch=0, metrics=metrics, onnx_max_abs_diff=diff,
                              train_seconds=doc["train_seconds"])
@@ -737,10 +745,7 @@ def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_d
                      np.abs(y[:, THIGH_OUTPUTS] - legs_net.predict_root(x)[:, THIGH_OUTPUTS]).max()))
     if diff > 1e-5:
         raise RuntimeError(f"{onnx_path} differs from its parts by {diff:.2e} (> 1e-5)")
-    metrics = {}
-    for split, ds in eval_sets.items():
-        metrics[split] = evaluate_orient(net.predict_root, ds)
-        metrics[split]["sequences"] = len(ds.sequences)
+    metrics = _evaluate_onnx(net, eval_sets)
     latency = _onnx_latency_ms(net, x[:, -1])
     arms_card_path = Path(arms_onnx).with_suffix(".json")
     arms_card = load_json(arms_card_path, "the arms network's card") if arms_card_path.is_file() else {}
@@ -788,13 +793,7 @@ def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_d
         mins = "-" if r["train_seconds"] is None else f"{r['train_seconds'] / 60:.1f}"
         lines.append(f"| `{r['run']}` | {r['seed']} | {r['best_epoch']} | {mins} | "
                      f"{_fmt(r['val_thigh_rot_deg'])} | `{r['command']}` |")
-    if data.get("bandai"):
-        lines += ["", "- Licence: trained on Bandai-Namco-Research-Motiondataset clips "
-                  "(CC BY-NC 4.0, (c) 2022 Bandai Namco Research Inc.): these weights are "
-                  "for non-commercial use only."]
-    lines += _metric_lines(metrics)
-    card_path = out / "orient_net.md"
-    card_path.write_text("\n".join(lines) + "\n")
+    card_path = _write_card_md(out, [*lines, "", *_licence_lines(data)], metrics)
     return OrientTrainResult(onnx_path=onnx_path, card_path=card_path, epochs_done=0,
                              best_epoch=0, metrics=metrics, onnx_max_abs_diff=diff,
                              train_seconds=doc["train_seconds"])
