@@ -26,6 +26,7 @@ from egovip.fusion.orient_net import (
     build_orient_model,
     export_onnx,
     orient_loss,
+    quantize_onnx,
 )
 from egovip.fusion.orient_train import OrientTrainConfig, cli_train_orient, train_orient
 from egovip.motion import load_any
@@ -827,3 +828,63 @@ def test_ensemble_of_runs_is_the_mean_of_its_members(tmp_path, tiny_dataset):
                      str(tmp_path / "y")]) == 2
     with pytest.raises(InputError, match=r"config\.json"):
         ensemble_orient([runs[0], tmp_path / "nothing"], tiny_dataset, tmp_path / "bad")
+
+
+def test_quantized_network_is_close_to_the_float_one_and_batch_invariant(tmp_path, tiny_dataset):
+    """``egovip train orient-quantize``: int8 weights (a quarter of the float file's bytes for
+    the weight matrices), the metadata kept, outputs within a measured bound of the float
+    file; since its activations are quantized over the whole input, a batch goes in one
+    window at a time, so ``run`` equals ``step`` exactly; bad sources are one-line errors."""
+    import onnx
+
+    from egovip.cli import main as cli_main
+    from egovip.fusion.orient_net import QUANT_KEY
+    from egovip.fusion.orient_train import _rotation_change_deg
+
+    cfg = OrientTrainConfig(epochs=2, batch_size=32, warmup_steps=2, window_fraction=0.5, seed=3,
+                            net=OrientNetConfig(arch="mlp", d_model=256, n_layers=2))
+    run = tmp_path / "mlp"
+    train_orient(tiny_dataset, run, cfg, command="pytest mlp 256")
+    out = tmp_path / "q"
+    assert cli_main(["train", "orient-quantize", "--onnx", str(run / "orient_net.onnx"),
+                     "--data", str(tiny_dataset), "--out", str(out)]) == 0
+    f32 = OrientationNetwork.from_file(run / "orient_net.onnx")
+    q8 = OrientationNetwork.from_file(out / "orient_net.onnx")
+    assert q8.quantized and not f32.quantized
+    assert (q8.window, q8.n_features, q8.fps) == (f32.window, f32.n_features, f32.fps)
+    meta = {p.key: p.value for p in onnx.load(str(out / "orient_net.onnx")).metadata_props}
+    assert "reduced range" in meta[QUANT_KEY] and meta["format"] == f32.metadata["format"]
+    # 256 x 720 + 256 x 256 float weights (0.99 MB) -> int8
+    assert (out / "orient_net.onnx").stat().st_size < 0.4 * (run / "orient_net.onnx").stat().st_size
+    seq = od.load_split(tiny_dataset, "val")[0]
+    f = od.sequence_features(seq, od.OrientAugmentConfig(), np.random.default_rng(0))
+    w = f.x[od.window_indices(seq.n_frames)]
+    yq, yf = q8.predict_root(w), f32.predict_root(w)
+    ang = _rotation_change_deg(yq, yf)
+    # measured: mean 0.2-0.3, max 1-2 degrees; a float copy would give 0
+    assert 1e-3 < ang.mean() < 1.0 and ang.max() < 5.0, (ang.mean(), ang.max())
+    # batch invariance: the batch equals the windows one by one, and run() equals step()
+    one = np.concatenate([q8.predict_root(w[i : i + 1]) for i in range(len(w))])
+    np.testing.assert_array_equal(yq, one)
+    together = q8._session.run(None, {"x": w.astype(np.float32)})[0]
+    assert np.abs(together - one).max() > 0  # what a batched call would have given instead
+    R = np.broadcast_to(np.eye(3), (len(f.x), 3, 3))
+    offline = q8.run(f.x, R)
+    q8.reset()
+    for t in range(len(f.x)):
+        np.testing.assert_array_equal(q8.step(f.x[t], R[t]), offline[t])
+    card = json.loads((out / "orient_net.json").read_text())
+    assert card["source"]["card"]["command"] == "pytest mlp 256"
+    assert card["change_vs_float"]["val"]["windows"] == 90
+    assert "orient-quantize" in (out / "orient_net.md").read_text()
+    # bad sources: already quantized, no card, not a network
+    assert cli_main(["train", "orient-quantize", "--onnx", str(out / "orient_net.onnx"), "--data",
+                     str(tiny_dataset), "--out", str(tmp_path / "qq")]) == 2
+    bare = tmp_path / "bare.onnx"
+    bare.write_bytes((run / "orient_net.onnx").read_bytes())
+    assert cli_main(["train", "orient-quantize", "--onnx", str(bare), "--data", str(tiny_dataset),
+                     "--out", str(tmp_path / "qb")]) == 2
+    junk = tmp_path / "junk.onnx"
+    junk.write_text("not onnx")
+    with pytest.raises(InputError, match=r"junk\.onnx"):
+        quantize_onnx(junk, tmp_path / "qj.onnx")

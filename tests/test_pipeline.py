@@ -521,3 +521,12 @@ def test_ignore_detections_rejects_bad_joint_names():
     for bad in ("l_ankle", 5, (3,)):
         with pytest.raises(InputError, match="tuple of joint names"):
             ReconstructorConfig(ignore_detections=bad)
+
+
+def test_bench_refuses_a_missing_orientation_network_before_timing(tmp_path, capsys):
+    from egovip.cli import main
+
+    missing = tmp_path / "none.onnx"
+    assert main(["bench", "--only", "pipeline", "--orient-net", str(missing)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none.onnx" in err[0] and "not found" in err[0]

@@ -141,9 +141,11 @@ def _network_ms(preset_name: str, runs: int, threads: int = 2) -> float:
 
 
 def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
-                       paper_runs: int = 5) -> str:
+                       paper_runs: int = 5, orient_net: str | None = None) -> str:
     """Per-stage ms per frame of the reconstruction (``ours``, ``ours8``, ``hg3d``, ``dip``)
-    on one synthetic 8-IMU capture, and the detector presets' network time."""
+    on one synthetic 8-IMU capture, and the detector presets' network time. ``orient_net``:
+    also ``ours`` with that orientation network file, and its ratios to the shipped one, in
+    the same run."""
     import tempfile
 
     from egovip import capture as capture_io
@@ -157,6 +159,10 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
     )
     from egovip.sim.synth import SynthConfig, synthesize
 
+    if orient_net:  # before anything is timed
+        from egovip.errors import require_file
+
+        require_file(orient_net, "--orient-net network")
     rows: dict[str, float] = {}
     notes: list[str] = []
     rows["detector network 'fast' (ORT, 2 threads, 1 stereo pair)"] = _network_ms("fast", 15)
@@ -167,10 +173,15 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
         cap = capture_io.load(out)
         frames_in = [frame_from_capture(cap, i) for i in range(cap.n_frames)]
         # ``ours`` also once with the orientation network's mirror pass (its test-time
-        # augmentation, docs/orient_net.md): its cost in the same run
-        for label, method, kw in (("ours", "ours", {}),
-                                  ("ours, mirror pass", "ours", {"orient_mirror": True}),
-                                  ("ours8", "ours8", {}), ("hg3d", "hg3d", {})):
+        # augmentation, docs/orient_net.md): its cost in the same run. One configuration after
+        # the other: stepping them frame by frame in turn was measured to slow every stage
+        # (the detector 17 -> 44 ms: each Reconstructor's ONNX Runtime threads spin after
+        # their run and take the cores from the next one's).
+        runs = [("ours", "ours", {}), ("ours, mirror pass", "ours", {"orient_mirror": True}),
+                ("ours8", "ours8", {}), ("hg3d", "hg3d", {})]
+        if orient_net:
+            runs.insert(1, (f"ours, {orient_net}", "ours", {"orient_net": orient_net}))
+        for label, method, kw in runs:
             if not default_detector_path(method).is_file():
                 notes.append(f"{label}: no shipped detector, skipped")
                 continue
@@ -191,6 +202,7 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
                     rows[f"{label}: {s}"] = float(np.median(v))
             rows[f"{label}: everything but the detector"] = float(np.median(rest))
             rows[f"{label}: total per frame"] = float(np.median(total))
+            del rec  # its sessions' threads go before the next configuration runs
         try:
             from egovip.baselines.dip import reconstruct_dip
 
@@ -211,6 +223,11 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
     fast = rows["detector network 'fast' (ORT, 2 threads, 1 stereo pair)"]
     paper = rows["detector network 'paper' (ORT, 2 threads, 1 stereo pair)"]
     lines += ["", f"detector: 'paper' / 'fast' = {paper / fast:.1f}x"]
+    if orient_net:
+        for stage in ("orient_net", "everything but the detector"):
+            a, b = rows.get(f"ours, {orient_net}: {stage}"), rows.get(f"ours: {stage}")
+            if a and b:
+                lines.append(f"ours {stage}: {orient_net} / shipped = {a / b:.2f}x")
     mirror = rows.get("ours, mirror pass: orient_net")
     if mirror and rows.get("ours: orient_net"):
         lines.append(f"orientation network stage: mirror pass / one pass = "

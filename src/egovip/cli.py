@@ -343,6 +343,12 @@ def _cmd_ensemble_orient(args: argparse.Namespace) -> int:
     return int(cli_ensemble_orient(args) or 0)
 
 
+def _cmd_quantize_orient(args: argparse.Namespace) -> int:
+    from egovip.fusion.orient_train import cli_quantize_orient
+
+    return int(cli_quantize_orient(args) or 0)
+
+
 def _cmd_train_orient(args: argparse.Namespace) -> int:
     from egovip.fusion.orient_train import cli_train_orient
 
@@ -425,7 +431,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.only in (None, "synth"):
         parts.append(run_bench(frames=args.frames, json_out=args.json_out))
     if args.only in (None, "pipeline"):
-        parts.append(run_bench_pipeline(frames=max(args.frames, 60), json_out=args.pipeline_json))
+        parts.append(run_bench_pipeline(frames=max(args.frames, 60), json_out=args.pipeline_json,
+                                        orient_net=args.orient_net))
     sys.stdout.write("\n\n".join(parts) + "\n")
     return 0
 
@@ -584,6 +591,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="dataset folders for the val / test evaluation")
     te.add_argument("--out", required=True, metavar="DIR")
     te.set_defaults(func=_cmd_ensemble_orient)
+    tq = trsub.add_parser("orient-quantize", help="an exported orientation network with int8 "
+                                                  "weights, evaluated next to the float file")
+    tq.add_argument("--onnx", required=True, metavar="FILE.onnx",
+                    help="exported network, its model card (.json) beside it")
+    tq.add_argument("--data", required=True, nargs="+", metavar="DIR",
+                    help="dataset folders for the val / test evaluation")
+    tq.add_argument("--out", required=True, metavar="DIR")
+    tq.add_argument("--per-tensor", action="store_true",
+                    help="one scale per weight matrix instead of one per output channel")
+    tq.add_argument("--full-range", action="store_true",
+                    help="8-bit instead of 7-bit weights (exact only on CPUs with VNNI)")
+    tq.set_defaults(func=_cmd_quantize_orient)
 
     tdp = trsub.add_parser("dip", help="the DIP baseline: 6 IMUs, BiLSTM over 20 past + 5 future "
                            "frames (paper 5)")
@@ -793,6 +812,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--json-out", default=None, help="also write the synthesis figures as JSON here")
     be.add_argument("--pipeline-json", default=None, help="also write the pipeline figures as JSON")
     be.add_argument("--only", default=None, choices=["synth", "pipeline"])
+    be.add_argument("--orient-net", default=None, metavar="FILE.onnx",
+                    help="also time ours with this orientation network, against the shipped "
+                         "one in the same run")
     be.set_defaults(func=_cmd_bench)
     return p
 

@@ -444,6 +444,73 @@ def compose_limb_split_onnx(arms_path: str | Path, legs_path: str | Path, path: 
     return path
 
 
+#: ONNX metadata key of a quantized network (its value says how; ``quantize_onnx``).
+QUANT_KEY = "quantization"
+
+
+@dataclass(frozen=True)
+class QuantizeConfig:
+    """How ``quantize_onnx`` quantizes (ONNX Runtime's dynamic quantization: int8 weights,
+    activations quantized per call from their own range)."""
+
+    per_channel: bool = True
+    """One scale per output channel of each weight matrix (measured on the shipped network's
+    test windows: p99 of the per-bone change 1.0-1.6 degrees, against 1.0-2.1 per tensor)."""
+    reduce_range: bool = True
+    """7-bit weights: the u8 x s8 products of CPUs without VNNI (AVX2's VPMADDUBSW) then
+    cannot saturate, so the file gives the same numbers on every x86 CPU."""
+
+    def describe(self) -> str:
+        return (f"int8 dynamic (ONNX Runtime quantize_dynamic: weights QInt8"
+                f"{', per channel' if self.per_channel else ', per tensor'}"
+                f"{', reduced range (7 bit)' if self.reduce_range else ''}; activations per call)")
+
+
+class _DropQuantAdvice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "pre-processing before quantization" not in record.getMessage()
+
+
+def quantize_onnx(src: str | Path, dst: str | Path, config: QuantizeConfig | None = None) -> Path:
+    """``src`` (an exported orientation network) with its MatMul / Gemm weights in int8
+    (``QuantizeConfig``), its metadata kept and ``QUANT_KEY`` added. The weights take a quarter
+    of the memory, so the network runs faster when the detector has just flushed the caches
+    (docs/orient_net.md, measured). The activations are quantized over the whole input
+    tensor, so a batch's outputs depend on the batch: ``OrientationNetwork`` runs a quantized
+    file one window at a time."""
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    config = config or QuantizeConfig()
+    src = require_file(src, "orientation network")
+    try:
+        model = onnx.load(str(src))
+    except Exception as e:
+        raise InputError(src, f"not a loadable ONNX model ({type(e).__name__}: {e})") from None
+    meta = {q.key: q.value for q in model.metadata_props}
+    if meta.get("format") != ONNX_FORMAT:
+        raise InputError(src, f"not an egovip orientation network (format {meta.get('format')!r})")
+    if QUANT_KEY in meta:
+        raise InputError(src, f"is quantized already ({meta[QUANT_KEY]})")
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    root, advice = logging.getLogger(), _DropQuantAdvice()
+    root.addFilter(advice)  # its "consider pre-processing" warning, on every call
+    try:
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8,
+                         per_channel=config.per_channel, reduce_range=config.reduce_range)
+    finally:
+        root.removeFilter(advice)
+    out = onnx.load(str(dst))
+    kept = {q.key: q.value for q in out.metadata_props}
+    del out.metadata_props[:]
+    for k, v in {**meta, **kept, QUANT_KEY: config.describe()}.items():
+        out.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(out)
+    onnx.save(out, str(dst))
+    return dst
+
+
 class OrientationNetwork:
     """Online upper-bone orientations from an exported network (ONNX Runtime, CPU).
 
@@ -468,6 +535,9 @@ class OrientationNetwork:
         self.n_features = int(n_features)
         #: the network takes the 5 body cues after eq. 12's 72 features (OrientNetConfig.body_cues)
         self.body_cues = self.n_features == N_FEATURES + N_BODY_CUES
+        #: an int8 file (``quantize_onnx``): its activations are quantized over the whole
+        #: input, so every window goes in alone and a batch gives what ``step`` would
+        self.quantized = QUANT_KEY in metadata
         self._buf = np.zeros((window, self.n_features), np.float32)
         self._head = 0  # ring index of the oldest frame once full
         self._count = 0
@@ -503,7 +573,8 @@ class OrientationNetwork:
             raise InputError(path, f"has a fixed batch of {inp.shape[0]}: the mirror pass needs a "
                                    "free batch dimension (files of export_onnx have one)")
         if isinstance(inp.shape[0], str):  # a named free batch dimension: fix it for step()
-            opts.add_free_dimension_override_by_name(inp.shape[0], 2 if mirror else 1)
+            one_call = mirror and QUANT_KEY not in meta  # a quantized file: one window a call
+            opts.add_free_dimension_override_by_name(inp.shape[0], 2 if one_call else 1)
             step_session = ort.InferenceSession(str(path), opts,
                                                 providers=["CPUExecutionProvider"])
         return cls(session, int(meta.get("window", WINDOW)), fps, meta, int(inp.shape[2]),
@@ -537,9 +608,16 @@ class OrientationNetwork:
             self._head = (self._head + 1) % self.window
 
     def predict_root(self, windows: np.ndarray) -> np.ndarray:
-        """Batched windows (B, n, 72) -> raw outputs (B, 36) (root frame, not projected)."""
+        """Batched windows (B, n, 72) -> raw outputs (B, 36) (root frame, not projected);
+        a quantized file's one window at a time (``quantized``)."""
         x = np.ascontiguousarray(windows, dtype=np.float32)
+        if self.quantized and len(x) > 1:
+            return np.concatenate([self._run_one(w[None]) for w in x])
         return self._session.run(None, {"x": x})[0]
+
+    def _run_one(self, w: np.ndarray) -> np.ndarray:
+        """One window (1, n, F) of a quantized file, on its batch-1 session."""
+        return self._step_session.run(None, {"x": w})[0]
 
     def step(self, features_t: np.ndarray, R_world_root: np.ndarray) -> np.ndarray:
         """One frame: features (72,) and the same ``R_world_root`` (3, 3) the features were
@@ -553,7 +631,10 @@ class OrientationNetwork:
         if not self.mirror:
             y = self._step_session.run(None, {"x": w[None]})[0][0]
             return decode_output(y, R_world_root)
-        y = self._step_session.run(None, {"x": np.stack([w, mirror_features(w)])})[0]
+        if self.quantized:
+            y = np.concatenate([self._run_one(w[None]), self._run_one(mirror_features(w)[None])])
+        else:
+            y = self._step_session.run(None, {"x": np.stack([w, mirror_features(w)])})[0]
         return decode_output(0.5 * (y[0] + mirror_outputs(y[1])), R_world_root)
 
     def run(self, features: np.ndarray, R_world_root: np.ndarray, batch: int = 512) -> np.ndarray:

@@ -43,10 +43,12 @@ from egovip.fusion.orient_data import (
     WINDOW,
     OrientAugmentConfig,
     OrientWindowDataset,
+    decode_output,
     load_split,
 )
 from egovip.fusion.orient_net import (
     ARM_OUTPUTS,
+    QUANT_KEY,
     THIGH_OUTPUTS,
     OrientationNetwork,
     OrientEnsemble,
@@ -54,10 +56,12 @@ from egovip.fusion.orient_net import (
     OrientMLP,
     OrientNetConfig,
     OrientTransformer,
+    QuantizeConfig,
     build_orient_model,
     compose_limb_split_onnx,
     export_onnx,
     orient_loss,
+    quantize_onnx,
     visual_skip,
 )
 
@@ -797,6 +801,159 @@ def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_d
     return OrientTrainResult(onnx_path=onnx_path, card_path=card_path, epochs_done=0,
                              best_epoch=0, metrics=metrics, onnx_max_abs_diff=diff,
                              train_seconds=doc["train_seconds"])
+
+
+def _source_config(card: dict, card_path: Path) -> OrientTrainConfig:
+    """The training config whose input corruption an exported network's card was evaluated
+    with: its own (one run) or its first member's (an ensemble; the thighs' first member of a
+    composed file)."""
+    d = card.get("config") or next((m.get("config") for m in card.get("members") or []
+                                    if m.get("config")), None)
+    if not isinstance(d, dict):
+        raise InputError(card_path, "names no training config (a 'config' or members' "
+                         "'config'), so the network cannot be evaluated as it was")
+    try:
+        return OrientTrainConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise InputError(card_path, f"not an orientation training config: {e}") from None
+
+
+def _step_latencies_ms(nets: dict[str, OrientationNetwork], x: np.ndarray, n: int = 200,
+                       flush_mb: int = 64) -> dict[str, dict[str, float]]:
+    """Median ``step`` time of each network, measured interleaved in one run: warm (the call
+    right after another) and cold (right after touching ``flush_mb`` MB, as the detector's
+    run does in the pipeline), milliseconds."""
+    R = np.eye(3)
+    big = np.ones(flush_mb * 2**20 // 8)
+    times = {k: {"warm": [], "cold": []} for k in nets}
+    for net in nets.values():
+        net.reset()
+        for k in range(20):
+            net.step(x[k % len(x)], R)
+    for k in range(n):
+        for name, net in nets.items():
+            big *= 1.0  # every cache line of the buffer, read and written
+            for kind in ("cold", "warm"):
+                t0 = time.perf_counter()
+                net.step(x[k % len(x)], R)
+                times[name][kind].append(time.perf_counter() - t0)
+    for net in nets.values():
+        net.reset()
+    return {k: {kind: float(np.median(v) * 1e3) for kind, v in t.items()}
+            for k, t in times.items()}
+
+
+def _rotation_change_deg(y_a: np.ndarray, y_b: np.ndarray) -> np.ndarray:
+    """Angle (degrees) between the decoded rotations of two raw outputs (B, 36) -> (B, 4)."""
+    eye = np.broadcast_to(np.eye(3), (len(y_a), 3, 3))
+    Ra, Rb = decode_output(y_a, eye), decode_output(y_b, eye)
+    c = (np.einsum("bkij,bkij->bk", Ra, Rb) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def quantize_orient(onnx_in: str | Path, data_dir, out_dir: str | Path, command: str = "",
+                    config: QuantizeConfig | None = None) -> OrientTrainResult:
+    """``onnx_in`` (an exported network with its card beside it) quantized to int8
+    (``quantize_onnx``) as ``out_dir/orient_net.onnx``, evaluated on val and test of
+    ``data_dir`` with the input corruption its card names, next to the float file on the same
+    windows: the change of every decoded rotation, both files' errors and step times. The
+    card keeps the source's card whole, so the training provenance goes with the file."""
+    from egovip.paths import weights_digest
+
+    config = config or QuantizeConfig()
+    onnx_in = require_file(onnx_in, "--onnx network")
+    net_f = OrientationNetwork.from_file(onnx_in)
+    if net_f.quantized:
+        raise InputError(onnx_in, f"is quantized already ({net_f.metadata.get(QUANT_KEY)})")
+    card_path = onnx_in.with_suffix(".json")
+    src_card = load_json(require_file(card_path, "the network's model card"), "model card")
+    if not isinstance(src_card, dict):
+        raise InputError(card_path, "the model card must be a JSON object")
+    cfg = _source_config(src_card, card_path)
+    if cfg.net.n_features != net_f.n_features or cfg.net.window != net_f.window:
+        raise InputError(card_path, f"its config takes {cfg.net.n_features} features x "
+                         f"{cfg.net.window} frames, the network {net_f.n_features} x {net_f.window}")
+    out = Path(out_dir)
+    onnx_path = quantize_onnx(onnx_in, out / ONNX_NAME, config)
+    net_q = OrientationNetwork.from_file(onnx_path)
+    dirs = _data_dirs(data_dir)
+    eval_sets = _eval_sets(dirs, cfg)
+    if not eval_sets:
+        raise InputError(data_dir, "no val or test sequences to evaluate the network on")
+    t0 = time.perf_counter()
+    metrics = _evaluate_onnx(net_q, eval_sets)
+    metrics_float = _evaluate_onnx(net_f, eval_sets)
+    change: dict = {}
+    for split, ds in eval_sets.items():
+        x, _, _ = ds.window_arrays(np.arange(len(ds)))
+        yq, yf = net_q.predict_root(x), net_f.predict_root(x)
+        ang = _rotation_change_deg(yq, yf)
+        change[split] = {"windows": len(x), "max_abs_output": float(np.abs(yq - yf).max()),
+                         "per_bone_deg": {b: {"mean": float(ang[:, i].mean()),
+                                              "p99": float(np.percentile(ang[:, i], 99)),
+                                              "max": float(ang[:, i].max())}
+                                          for i, b in enumerate(UPPER_BONES)}}
+    log.info("evaluated both files in %.0f s", time.perf_counter() - t0)
+    ds0 = next(iter(eval_sets.values()))
+    xs, _, _ = ds0.window_arrays(np.arange(min(256, len(ds0))))
+    lat = _step_latencies_ms({"int8": net_q, "float": net_f}, xs[:, -1])
+    sizes = {"int8": onnx_path.stat().st_size, "float": onnx_in.stat().st_size}
+    data = _data_summary(dirs, [])
+    if src_card.get("data", {}).get("bandai"):
+        data["bandai"] = True
+    doc = {"model": "egovip orientation network, int8 (paper 4.5)", "onnx": ONNX_NAME,
+           "command": command, "quantization": config.describe(),
+           "quantize_config": dataclasses.asdict(config), "config": cfg.to_dict(),
+           "source": {"file": str(onnx_in), "digest": weights_digest(onnx_in), "card": src_card},
+           "written": time.strftime("%Y-%m-%d %H:%M:%S %z"), "data": data, "metrics": metrics,
+           "metrics_float": metrics_float, "change_vs_float": change,
+           "onnx_step_latency_ms": lat["int8"]["warm"], "step_latency_ms": lat,
+           "size_bytes": sizes, "train_seconds": src_card.get("train_seconds"),
+           "members": src_card.get("members")}
+    (out / "orient_net.json").write_text(json.dumps(doc, indent=2))
+    test = change.get("test") or next(iter(change.values()))
+    lines = [
+        "# Orientation network, int8 (paper 4.5)", "",
+        f"`{ONNX_NAME}`: `{onnx_in}` with its weights in int8, inputs and outputs as there "
+        f"(B, {net_f.window}, {net_f.n_features}) -> (B, 36) (docs/orient_net.md).", "",
+        f"- Command: `{command}`",
+        f"- Quantization: {config.describe()}; written {doc['written']}",
+        f"- Source: `{onnx_in}` ({doc['source']['digest']}), made by `{src_card.get('command')}`"
+        "; its card is kept whole in this card's JSON (`source.card`)",
+        f"- Size {sizes['int8'] / 1e6:.1f} MB against {sizes['float'] / 1e6:.1f} MB; one `step` "
+        f"{lat['int8']['warm']:.2f} ms against {lat['float']['warm']:.2f} warm, "
+        f"{lat['int8']['cold']:.2f} against {lat['float']['cold']:.2f} right after a "
+        "64 MB memory sweep (ONNX Runtime, 1 thread, medians, measured interleaved in one run)",
+        f"- Change of the decoded rotations against the float file on the {test['windows']} "
+        "test windows (degrees, mean / p99 / max): " + "; ".join(
+            f"{b} {v['mean']:.2f} / {v['p99']:.2f} / {v['max']:.1f}"
+            for b, v in test["per_bone_deg"].items()),
+        f"- Evaluated on {', '.join('`' + r['dir'] + '`' for r in data['dirs'])} with the input "
+        "corruption of the source card's (first member's) config",
+    ]
+    split = "test" if "test" in metrics else next(iter(metrics))
+    lines.append(f"- Upper-bone error on the {split} windows (all bones, rotation): "
+                 f"{_fmt(metrics[split]['net']['rot_deg']['all']['mean'])} deg, the float file "
+                 f"{_fmt(metrics_float[split]['net']['rot_deg']['all']['mean'])} (tables below: "
+                 "this file)")
+    card_md = _write_card_md(out, [*lines, "", *_licence_lines(data)], metrics)
+    return OrientTrainResult(onnx_path=onnx_path, card_path=card_md, epochs_done=0, best_epoch=0,
+                             metrics=metrics, onnx_max_abs_diff=float(test["max_abs_output"]),
+                             train_seconds=float(src_card.get("train_seconds") or 0.0))
+
+
+def cli_quantize_orient(args) -> int:
+    """Handler of ``egovip train orient-quantize``."""
+    command = "egovip train orient-quantize " + " ".join(
+        ["--onnx", shlex.quote(args.onnx), "--data", *map(shlex.quote, args.data), "--out",
+         shlex.quote(args.out)] + (["--per-tensor"] if args.per_tensor else [])
+        + (["--full-range"] if args.full_range else []))
+    cfg = QuantizeConfig(per_channel=not args.per_tensor, reduce_range=not args.full_range)
+    res = quantize_orient(args.onnx, [Path(d) for d in args.data], Path(args.out), command, cfg)
+    m = res.metrics.get("test") or next(iter(res.metrics.values()))
+    sys.stdout.write(f"wrote {res.onnx_path} and {res.card_path}: upper-bone error "
+                     f"{m['net']['rot_deg']['all']['mean']:.2f} deg\n")
+    return 0
 
 
 def cli_ensemble_orient(args) -> int:
