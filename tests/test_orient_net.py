@@ -873,6 +873,13 @@ def test_quantized_network_is_close_to_the_float_one_and_batch_invariant(tmp_pat
     q8.reset()
     for t in range(len(f.x)):
         np.testing.assert_array_equal(q8.step(f.x[t], R[t]), offline[t])
+    # ... with the mirror pass too (each window and its mirror in calls of their own)
+    q8m = OrientationNetwork.from_file(out / "orient_net.onnx", mirror=True)
+    offline_m = q8m.run(f.x, R)
+    assert np.abs(offline_m - offline).max() > 1e-4  # the mirror pass does change the output
+    q8m.reset()
+    for t in range(len(f.x)):
+        np.testing.assert_array_equal(q8m.step(f.x[t], R[t]), offline_m[t])
     card = json.loads((out / "orient_net.json").read_text())
     assert card["source"]["card"]["command"] == "pytest mlp 256"
     assert card["change_vs_float"]["val"]["windows"] == 90
