@@ -891,6 +891,11 @@ def test_quantized_network_is_close_to_the_float_one_and_batch_invariant(tmp_pat
     bare.write_bytes((run / "orient_net.onnx").read_bytes())
     assert cli_main(["train", "orient-quantize", "--onnx", str(bare), "--data", str(tiny_dataset),
                      "--out", str(tmp_path / "qb")]) == 2
+    before = (run / "orient_net.onnx").read_bytes()  # --out on the source: refused, kept
+    assert cli_main(["train", "orient-quantize", "--onnx", str(run / "orient_net.onnx"), "--data",
+                     str(tiny_dataset), "--out", str(run)]) == 2
+    assert (run / "orient_net.onnx").read_bytes() == before
+    assert not list(out.glob(".*partial"))  # the int8 file was renamed once its card was written
     junk = tmp_path / "junk.onnx"
     junk.write_text("not onnx")
     with pytest.raises(InputError, match=r"junk\.onnx"):

@@ -858,7 +858,6 @@ def quantize_orient(onnx_in: str | Path, data_dir, out_dir: str | Path, command:
     ``data_dir`` with the input corruption its card names, next to the float file on the same
     windows: the change of every decoded rotation, both files' errors and step times. The
     card keeps the source's card whole, so the training provenance goes with the file."""
-    from egovip.paths import weights_digest
 
     config = config or QuantizeConfig()
     onnx_in = require_file(onnx_in, "--onnx network")
@@ -874,12 +873,35 @@ def quantize_orient(onnx_in: str | Path, data_dir, out_dir: str | Path, command:
         raise InputError(card_path, f"its config takes {cfg.net.n_features} features x "
                          f"{cfg.net.window} frames, the network {net_f.n_features} x {net_f.window}")
     out = Path(out_dir)
-    onnx_path = quantize_onnx(onnx_in, out / ONNX_NAME, config)
-    net_q = OrientationNetwork.from_file(onnx_path)
+    onnx_path = out / ONNX_NAME
+    if onnx_path.resolve() == onnx_in.resolve():
+        raise InputError("--out", f"{out} holds the source network: its int8 file and card "
+                         "would replace it")
     dirs = _data_dirs(data_dir)
     eval_sets = _eval_sets(dirs, cfg)
     if not eval_sets:
         raise InputError(data_dir, "no val or test sequences to evaluate the network on")
+    # written under another name until its card is: a stopped run leaves no card-less file
+    partial = quantize_onnx(onnx_in, out / f".{ONNX_NAME}.partial", config)
+    try:
+        net_q = OrientationNetwork.from_file(partial)
+        result = _quantized_card(net_q, net_f, onnx_in, src_card, cfg, config, eval_sets,
+                                 dirs, out, partial, command)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    partial.replace(onnx_path)
+    return dataclasses.replace(result, onnx_path=onnx_path)
+
+
+def _quantized_card(net_q: OrientationNetwork, net_f: OrientationNetwork, onnx_in: Path,
+                    src_card: dict, cfg: OrientTrainConfig, config: QuantizeConfig,
+                    eval_sets: dict, dirs: list[Path], out: Path, q_path: Path,
+                    command: str) -> OrientTrainResult:
+    """``quantize_orient``'s evaluation and model card (``out/orient_net.json`` and ``.md``)
+    of the int8 file ``q_path`` against the float ``onnx_in``."""
+    from egovip.paths import weights_digest
+
     t0 = time.perf_counter()
     metrics = _evaluate_onnx(net_q, eval_sets)
     metrics_float = _evaluate_onnx(net_f, eval_sets)
@@ -897,7 +919,7 @@ def quantize_orient(onnx_in: str | Path, data_dir, out_dir: str | Path, command:
     ds0 = next(iter(eval_sets.values()))
     xs, _, _ = ds0.window_arrays(np.arange(min(256, len(ds0))))
     lat = _step_latencies_ms({"int8": net_q, "float": net_f}, xs[:, -1])
-    sizes = {"int8": onnx_path.stat().st_size, "float": onnx_in.stat().st_size}
+    sizes = {"int8": q_path.stat().st_size, "float": onnx_in.stat().st_size}
     data = _data_summary(dirs, [])
     if src_card.get("data", {}).get("bandai"):
         data["bandai"] = True
@@ -937,7 +959,7 @@ def quantize_orient(onnx_in: str | Path, data_dir, out_dir: str | Path, command:
                  f"{_fmt(metrics_float[split]['net']['rot_deg']['all']['mean'])} (tables below: "
                  "this file)")
     card_md = _write_card_md(out, [*lines, "", *_licence_lines(data)], metrics)
-    return OrientTrainResult(onnx_path=onnx_path, card_path=card_md, epochs_done=0, best_epoch=0,
+    return OrientTrainResult(onnx_path=q_path, card_path=card_md, epochs_done=0, best_epoch=0,
                              metrics=metrics, onnx_max_abs_diff=float(test["max_abs_output"]),
                              train_seconds=float(src_card.get("train_seconds") or 0.0))
 
