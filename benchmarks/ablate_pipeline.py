@@ -33,6 +33,10 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
   rotation moved the fraction F of the way to the truth (along the geodesic), so its angle
   error shrinks by F: how much better would the network have to be?
 * ``oracle-spine``: the hips pulled to the true spine length instead of the stature cue's.
+* ``leg-prior=W``: ``FloorConfig.leg_prior_weight`` W instead of the shipped 0.28 (0.5
+  without ``=``; ``leg-prior=0`` is the floor's length alone, as before session 15): the
+  legs' length that share from the body model, the rest from the floor, the hips moved to
+  keep the foot on the floor.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 ``--detections MODEL.onnx`` detects every capture with that detector export first (cached as
@@ -93,7 +97,7 @@ def without_depth_scale(det, rig):
 
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
          "infer", "mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
-         "oracle-thighs", "oracle-spine"}
+         "oracle-thighs", "oracle-spine", "leg-prior"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -184,7 +188,7 @@ def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
     return path
 
 
-_FRACTION_PARTS = ("oracle-upper", "oracle-arms", "oracle-thighs")
+_FRACTION_PARTS = ("oracle-upper", "oracle-arms", "oracle-thighs", "leg-prior")
 
 
 def _split_fractions(parts: set[str]) -> tuple[set[str], dict[str, float]]:
@@ -224,7 +228,9 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
                                      else {}),
                                   **({"length_prior_weight": 1.0} if "prior-once" in parts
                                      else {})),
-        floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(),
+        floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(
+            **({"leg_prior_weight": fractions.get("leg-prior", 0.5)} if "leg-prior" in parts
+               else {})),
         stature=StatureConfig(enabled="no-stature" not in parts))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):

@@ -256,13 +256,54 @@ def test_leg_lengths_from_the_floor_recover_a_wrong_scale(cap8):
     wrong = true.copy()
     legs = [sk.B[b] for b in ("l_thigh", "r_thigh", "l_lower_leg", "r_lower_leg")]
     wrong[legs] *= 1.25
-    est = LegLengthFromFloor(FloorConfig())
+    est = LegLengthFromFloor(FloorConfig(leg_prior_weight=0.0))  # the floor's length alone
     for t in range(cap8.n_frames):
         out = est.step(gt["joints"][t], np.ones(sk.K, bool), gt["bone_rot"][t], np.ones(8, bool), wrong)
     np.testing.assert_allclose(out[legs], true[legs], rtol=0.03)
+    assert est.hip_shift_m == 0.0
     off = LegLengthFromFloor(FloorConfig(floor_z=None))
     assert np.array_equal(off.step(gt["joints"][0], np.ones(sk.K, bool), gt["bone_rot"][0],
                                    np.ones(8, bool), wrong), wrong)
+
+
+def test_floor_and_prior_leg_lengths_mix_and_the_hips_move_to_keep_the_foot_down(cap8):
+    """``FloorConfig.leg_prior_weight``: true leg lengths with hips 3 cm too high (a detector
+    bias) -> with the prior's full weight the lengths stay and the moved hips end where they
+    end without the bias (the floor and the lengths fix their height); with a share w the
+    scale is (1 - w) s_floor + w and the hip move keeps the lower foot on the floor; a
+    weight outside [0, 1] is refused."""
+    from egovip.pipeline import FloorConfig, LegLengthFromFloor
+
+    gt = cap8.groundtruth
+    true = gt["bone_lengths"]
+    legs = [sk.B[b] for b in ("l_thigh", "r_thigh", "l_lower_leg", "r_lower_leg")]
+    hips = [sk.J["l_hip"], sk.J["r_hip"]]
+    ones = np.ones(sk.K, bool), np.ones(8, bool)
+    res = {}
+    for w, bias in ((0.0, 0.03), (0.28, 0.03), (1.0, 0.03), (1.0, 0.0)):
+        est = LegLengthFromFloor(FloorConfig(leg_prior_weight=w))
+        for t in range(cap8.n_frames):
+            J = gt["joints"][t].copy()
+            J[hips, 2] += bias
+            out = est.step(J, ones[0], gt["bone_rot"][t], ones[1], true)
+        res[w if bias else "unbiased"] = (est.floor_scale, est.scale, est.hip_shift_m, out)
+    s_floor = res[0.0][0]
+    assert s_floor > 1.02  # the high hips make the floor ask for longer legs
+    assert res[0.0][2] == 0.0 and res[0.0][1] == s_floor
+    assert res[1.0][1] == 1.0  # the prior's (here true) lengths
+    np.testing.assert_allclose(res[1.0][3][legs], true[legs], rtol=1e-12)
+    # the hips' bias taken out: biased hips + their move = unbiased hips + theirs (a walk's
+    # stance ankle is not exactly at ankle_height_m, so neither move is 0 or -3 cm alone)
+    assert 0.03 + res[1.0][2] == pytest.approx(res["unbiased"][2], abs=0.003)
+    assert res[1.0][2] < -0.015
+    drop = est._drop  # the last run's, the same frames
+    f, sc, shift, out = res[0.28]
+    assert f == pytest.approx(s_floor) and sc == pytest.approx(0.72 * s_floor + 0.28)
+    np.testing.assert_allclose(out[legs], true[legs] * sc, rtol=1e-12)
+    # the lower foot stays where the floor scale put it: hip + shift - scale * drop
+    assert shift == pytest.approx((sc - s_floor) * drop) and -0.03 < shift < 0
+    with pytest.raises(InputError, match="leg_prior_weight"):
+        FloorConfig(leg_prior_weight=1.5)
 
 
 def test_hidden_elbow_and_knee_follow_the_seen_tip_and_the_lower_bone(cap8):
@@ -290,8 +331,11 @@ def test_hidden_elbow_and_knee_follow_the_seen_tip_and_the_lower_bone(cap8):
 
 def test_stature_cue_pulls_hips_that_are_too_near_back(cap8, gt_det):
     """Hip detections 8 % too near the cameras (the depth bias of a network that regresses
-    to the mean body): the headset height's spine length moves the hips back."""
-    from egovip.pipeline import StatureConfig
+    to the mean body): the headset height's spine length moves the hips back. The floor's
+    hip move is off here (``leg_prior_weight`` 0): with exact knee detections and a prior
+    conditioned on the biased spine it follows the bias back (measured: 0.96 cm without it,
+    3.25 with it; docs/pipeline.md)."""
+    from egovip.pipeline import FloorConfig, StatureConfig
 
     det = dataclasses.replace(gt_det, depth=gt_det.depth.copy(), p_head=gt_det.p_head.copy())
     hips = [sk.J["l_hip"], sk.J["r_hip"]]
@@ -301,7 +345,8 @@ def test_stature_cue_pulls_hips_that_are_too_near_back(cap8, gt_det):
         det.p_head[:, c, hips] = centre + 0.92 * (det.p_head[:, c, hips] - centre)
     err = {}
     for on in (True, False):
-        res = Reconstructor(cap8.rig, _config("ours", stature=StatureConfig(enabled=on)),
+        res = Reconstructor(cap8.rig, _config("ours", stature=StatureConfig(enabled=on),
+                                              floor=FloorConfig(leg_prior_weight=0.0)),
                             fps=cap8.fps).run(cap8, detections=det, progress=False)
         late = slice(40, None)  # once the cue has 30 frames
         err[on] = np.linalg.norm(res.joints[late][:, hips] - cap8.groundtruth["joints"][late][:, hips],
@@ -530,3 +575,29 @@ def test_bench_refuses_a_missing_orientation_network_before_timing(tmp_path, cap
     assert main(["bench", "--only", "pipeline", "--orient-net", str(missing)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "none.onnx" in err[0] and "not found" in err[0]
+
+
+def test_the_floors_hip_move_reaches_the_output_not_the_multiview_step(cap8, gt_det):
+    """With ``leg_prior_weight`` > 0 the body fit gets the hips moved by ``hip_shift_m``,
+    while the multi-view step's hips (and so the floor scale measured on them) stay those
+    of the run without the move: the move is not fed back into the next frame's fusion."""
+    from egovip.pipeline import FloorConfig
+
+    hips = [sk.J["l_hip"], sk.J["r_hip"]]
+    runs = {}
+    for w in (0.0, 0.28):
+        rec = Reconstructor(cap8.rig, _config("ours8", floor=FloorConfig(leg_prior_weight=w)),
+                            fps=cap8.fps)
+        rec.reset()
+        mv, out, shift = [], [], []
+        for i in range(cap8.n_frames):
+            state = rec.step(frame_from_capture(cap8, i, gt_det.frame(i)))
+            mv.append(rec.report.multiview.joints_world[hips])
+            out.append(state.joints_world[hips])
+            shift.append(rec.legs.hip_shift_m)
+        runs[w] = np.array(mv), np.array(out), np.array(shift)
+    np.testing.assert_allclose(runs[0.28][0], runs[0.0][0], atol=1e-9)
+    moved = np.abs(runs[0.28][2]) > 1e-4
+    assert moved.sum() > cap8.n_frames // 2 and not np.any(runs[0.0][2])
+    dz = runs[0.28][1][..., 2] - runs[0.28][0][..., 2]  # output hips minus fused hips
+    np.testing.assert_allclose(dz[moved], np.repeat(runs[0.28][2][moved, None], 2, 1), atol=2e-3)

@@ -112,6 +112,20 @@ class FloorConfig:
     window: int = 600
     min_frames: int = 15
     scale_range: tuple[float, float] = (0.7, 1.4)
+    leg_prior_weight: float = 0.28
+    """Share of the body-model leg length (the lengths the multi-view step gives, from the
+    bone prior) in the legs' length, the floor's share being the rest; the hips then move
+    vertically so that the lower foot still stands on the floor (egovip addition,
+    docs/pipeline.md). 0: the floor's length, the hips where the detector put them (before
+    session 15). In inverse-variance terms ``s_floor^2 / (s_floor^2 + s_prior^2)``: per
+    validation capture the floor's leg length was 2.43 cm RMS off and the prior's (from the
+    measured torso and arm bones) 3.91, which gives 0.28; 0.15 / 0.28 / 0.5 gave `ours` 4.28 /
+    4.26 / 4.28 cm there (0: 4.33)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.leg_prior_weight <= 1.0:
+            raise InputError("FloorConfig.leg_prior_weight",
+                             f"must be in [0, 1], got {self.leg_prior_weight!r}")
 
 
 @dataclass(frozen=True)
@@ -375,6 +389,8 @@ def frame_from_capture(capture, i: int, detection=None, with_images: bool = True
 
 
 _HIPS = np.array([sk.J["l_hip"], sk.J["r_hip"]])
+#: The joints that hang from the hips (moved with them by the floor's hip shift).
+_BELOW_HIPS = [sk.J[n] for n in ("l_knee", "r_knee", "l_ankle", "r_ankle")]
 #: Hip-centre height over the standing headset height of an upright adult, used for the body
 #: cues only until the hips are first seen (median of the Bandai training sequences: 0.57).
 _HIP_RATIO_STANDING = 0.57
@@ -416,6 +432,13 @@ class LegLengthFromFloor:
 
         self._s = RunningQuantile(self.config.quantile, self.config.window)
         self.scale = 1.0
+        #: the floor's own scale (``scale`` is it mixed with the prior's 1 by
+        #: ``leg_prior_weight``)
+        self.floor_scale = 1.0
+        #: vertical move of the hips (m) that keeps the lower foot on the floor with
+        #: ``scale`` instead of ``floor_scale``; 0 with ``leg_prior_weight`` 0
+        self.hip_shift_m = 0.0
+        self._drop = None
 
     def step(self, joints: np.ndarray, valid: np.ndarray, bone_rot: np.ndarray,
              bone_given: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -430,14 +453,19 @@ class LegLengthFromFloor:
             drop = -(lengths[b_th] * bone_rot[i_th, 2, 1] + lengths[b_ll] * bone_rot[i_ll, 2, 1])
             if drop < 0.3:
                 continue
-            ankle_z = joints[hip, 2] - self.scale * drop
+            ankle_z = joints[hip, 2] - self.floor_scale * drop
             if best is None or ankle_z < best[0]:
-                best = (ankle_z, (joints[hip, 2] - cfg.floor_z - cfg.ankle_height_m) / drop)
+                best = (ankle_z, (joints[hip, 2] - cfg.floor_z - cfg.ankle_height_m) / drop, drop)
         if best is not None and np.isfinite(best[1]):
             self._s.push(best[1])
+            self._drop = best[2]
         if len(self._s) >= cfg.min_frames:
             lo, hi = cfg.scale_range
-            self.scale = float(np.clip(self._s.value(), lo, hi))
+            self.floor_scale = float(np.clip(self._s.value(), lo, hi))
+            w = cfg.leg_prior_weight
+            self.scale = (1.0 - w) * self.floor_scale + w
+            if w > 0 and self._drop is not None:
+                self.hip_shift_m = (self.scale - self.floor_scale) * self._drop
         out = np.array(lengths, dtype=float)
         for _, b_th, b_ll, _, _ in _LEGS:
             out[[b_th, b_ll]] *= self.scale
@@ -585,7 +613,7 @@ class Reconstructor:
         dframe = DetectionFrame(px=det.px, depth=det.depth, conf=det.conf, visible=visible,
                                 p_head=det.p_head)
         t1 = time.perf_counter()
-        prev = None if self._state is None else self._state.joints_world
+        prev = None if self._state is None else self._prev_fusion
         self.fusion.spine_target_m = self._spine_target(frame)
         mv = self.fusion.step(dframe, frame.T_world_head, prev)
         timings["multiview"] = (time.perf_counter() - t1) * 1e3
@@ -639,13 +667,27 @@ class Reconstructor:
                 timings["orient_net"] = (time.perf_counter() - t3) * 1e3
         t4 = time.perf_counter()
         lengths = mv.bone_lengths
+        shift = 0.0
         if bone_given.any():
             lengths = self.legs.step(J, mv.valid, bone_rot, bone_given, lengths)
+            shift = self.legs.hip_shift_m
+            if shift and mv.valid[_HIPS].all():  # FloorConfig.leg_prior_weight
+                J = J.copy()
+                J[_HIPS, 2] += shift
+            else:
+                shift = 0.0
         state = self.body.step(J, fit_valid, bone_rot if bone_given.any() else None,
                                bone_given if bone_given.any() else None, lengths)
         state.observed = state.observed & mv.valid  # an inferred elbow / knee was not seen
         timings["body_fit"] = (time.perf_counter() - t4) * 1e3
         self._state = state
+        # the multi-view step's previous frame without the floor's hip move, so that the
+        # hips it gives, and the floor scale measured on them, stay the detector's
+        self._prev_fusion = state.joints_world
+        if shift:
+            self._prev_fusion = state.joints_world.copy()
+            moved = [*_HIPS, *(j for j in _BELOW_HIPS if not state.observed[j])]
+            self._prev_fusion[moved, 2] -= shift
         latency = (time.perf_counter() - t0) * 1e3
         if frame.detection is not None:  # detections made elsewhere: count their own time
             latency += float(getattr(frame.detection, "latency_ms", 0.0))
