@@ -298,10 +298,18 @@ def test_floor_and_prior_leg_lengths_mix_and_the_hips_move_to_keep_the_foot_down
     assert res[1.0][2] < -0.015
     drop = est._drop  # the last run's, the same frames
     f, sc, shift, out = res[0.28]
-    assert f == pytest.approx(s_floor) and sc == pytest.approx(0.72 * s_floor + 0.28)
+    assert f == pytest.approx(s_floor) and sc == pytest.approx(0.72 * s_floor + 0.28)  # w 0.28
     np.testing.assert_allclose(out[legs], true[legs] * sc, rtol=1e-12)
     # the lower foot stays where the floor scale put it: hip + shift - scale * drop
     assert shift == pytest.approx((sc - s_floor) * drop) and -0.03 < shift < 0
+    # the prior's share from given prior lengths: legs 25 % too long in the multi-view
+    # lengths, the true ones as the prior's, its full weight -> the true lengths
+    wrong = true.copy()
+    wrong[legs] *= 1.25
+    est = LegLengthFromFloor(FloorConfig(leg_prior_weight=1.0))
+    for t in range(cap8.n_frames):
+        out = est.step(gt["joints"][t], ones[0], gt["bone_rot"][t], ones[1], wrong, true)
+    np.testing.assert_allclose(out[legs], true[legs], rtol=1e-12)
     with pytest.raises(InputError, match="leg_prior_weight"):
         FloorConfig(leg_prior_weight=1.5)
 
@@ -331,11 +339,10 @@ def test_hidden_elbow_and_knee_follow_the_seen_tip_and_the_lower_bone(cap8):
 
 def test_stature_cue_pulls_hips_that_are_too_near_back(cap8, gt_det):
     """Hip detections 8 % too near the cameras (the depth bias of a network that regresses
-    to the mean body): the headset height's spine length moves the hips back. The floor's
-    hip move is off here (``leg_prior_weight`` 0): with exact knee detections and a prior
-    conditioned on the biased spine it follows the bias back (measured: 0.96 cm without it,
-    3.25 with it; docs/pipeline.md)."""
-    from egovip.pipeline import FloorConfig, StatureConfig
+    to the mean body): the headset height's spine length moves the hips back, in the
+    multi-view step and through the leg prior of the floor's hip move (measured: 4.15 cm
+    without the cue, 0.41 with it; 0.96 with the cue and without the floor's move)."""
+    from egovip.pipeline import StatureConfig
 
     det = dataclasses.replace(gt_det, depth=gt_det.depth.copy(), p_head=gt_det.p_head.copy())
     hips = [sk.J["l_hip"], sk.J["r_hip"]]
@@ -345,13 +352,12 @@ def test_stature_cue_pulls_hips_that_are_too_near_back(cap8, gt_det):
         det.p_head[:, c, hips] = centre + 0.92 * (det.p_head[:, c, hips] - centre)
     err = {}
     for on in (True, False):
-        res = Reconstructor(cap8.rig, _config("ours", stature=StatureConfig(enabled=on),
-                                              floor=FloorConfig(leg_prior_weight=0.0)),
+        res = Reconstructor(cap8.rig, _config("ours", stature=StatureConfig(enabled=on)),
                             fps=cap8.fps).run(cap8, detections=det, progress=False)
         late = slice(40, None)  # once the cue has 30 frames
         err[on] = np.linalg.norm(res.joints[late][:, hips] - cap8.groundtruth["joints"][late][:, hips],
                                  axis=-1).mean()
-    assert err[True] < 0.75 * err[False], err
+    assert err[True] < 0.5 * err[False] and err[True] < 0.01, err
 
 
 def test_online_detector_gets_the_same_wearer_scale_as_egovip_detect(cap8):

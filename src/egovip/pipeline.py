@@ -112,15 +112,15 @@ class FloorConfig:
     window: int = 600
     min_frames: int = 15
     scale_range: tuple[float, float] = (0.7, 1.4)
-    leg_prior_weight: float = 0.28
-    """Share of the body-model leg length (the lengths the multi-view step gives, from the
-    bone prior) in the legs' length, the floor's share being the rest; the hips then move
-    vertically so that the lower foot still stands on the floor (egovip addition,
-    docs/pipeline.md). 0: the floor's length, the hips where the detector put them (before
-    session 15). In inverse-variance terms ``s_floor^2 / (s_floor^2 + s_prior^2)``: per
-    validation capture the floor's leg length was 2.43 cm RMS off and the prior's (from the
-    measured torso and arm bones) 3.91, which gives 0.28; 0.15 / 0.28 / 0.5 gave `ours` 4.28 /
-    4.26 / 4.28 cm there (0: 4.33)."""
+    leg_prior_weight: float = 0.33
+    """Share of the body model's leg length in the legs' length, the floor's share being
+    the rest; the hips then move vertically so that the lower foot still stands on the floor
+    (egovip addition, docs/pipeline.md). The body model's length is the bone prior's given
+    the stature cue's spine alone (``Reconstructor``; without the cue the multi-view step's
+    lengths). 0: the floor's length, the hips where the detector put them (before session
+    15). In inverse-variance terms ``s_floor^2 / (s_floor^2 + s_prior^2)``: per validation
+    capture the floor's leg length was 2.43 cm RMS off and the stature prior's 3.47, which
+    gives 0.33."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.leg_prior_weight <= 1.0:
@@ -441,8 +441,11 @@ class LegLengthFromFloor:
         self._drop = None
 
     def step(self, joints: np.ndarray, valid: np.ndarray, bone_rot: np.ndarray,
-             bone_given: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-        """Update from one frame; returns ``lengths`` with the leg bones scaled."""
+             bone_given: np.ndarray, lengths: np.ndarray,
+             prior_lengths: np.ndarray | None = None) -> np.ndarray:
+        """Update from one frame; returns ``lengths`` with the leg bones scaled.
+        ``prior_lengths``: (16,) the body model's expected lengths, whose legs are the
+        prior's share (``FloorConfig.leg_prior_weight``); None: ``lengths``' own legs."""
         cfg = self.config
         if cfg.floor_z is None:
             return lengths
@@ -463,7 +466,11 @@ class LegLengthFromFloor:
             lo, hi = cfg.scale_range
             self.floor_scale = float(np.clip(self._s.value(), lo, hi))
             w = cfg.leg_prior_weight
-            self.scale = (1.0 - w) * self.floor_scale + w
+            s_prior = 1.0
+            if w > 0 and prior_lengths is not None:
+                legs = [b for _, b_th, b_ll, _, _ in _LEGS for b in (b_th, b_ll)]
+                s_prior = float(np.sum(prior_lengths[legs]) / np.sum(np.asarray(lengths)[legs]))
+            self.scale = (1.0 - w) * self.floor_scale + w * s_prior
             if w > 0 and self._drop is not None:
                 self.hip_shift_m = (self.scale - self.floor_scale) * self._drop
         out = np.array(lengths, dtype=float)
@@ -567,6 +574,7 @@ class Reconstructor:
         if self._orient is not None:
             self._orient.reset()
         self._state: BodyState | None = None
+        self._leg_prior_cache: tuple[float, np.ndarray] | None = None
         self._R_root = np.eye(3)
         self._root_known = False
         self.report = None
@@ -669,7 +677,8 @@ class Reconstructor:
         lengths = mv.bone_lengths
         shift = 0.0
         if bone_given.any():
-            lengths = self.legs.step(J, mv.valid, bone_rot, bone_given, lengths)
+            lengths = self.legs.step(J, mv.valid, bone_rot, bone_given, lengths,
+                                     self._stature_leg_prior(lengths))
             shift = self.legs.hip_shift_m
             if shift and mv.valid[_HIPS].all():  # FloorConfig.leg_prior_weight
                 J = J.copy()
@@ -723,6 +732,22 @@ class Reconstructor:
         hip = self._hip_height if self._hip_height is not None else _HIP_RATIO_STANDING * H
         return {"p_world_head": p_head, "head_drop_m": p_head[2] - floor_z - H,
                 "hip_ratio": hip / H}
+
+    def _stature_leg_prior(self, lengths: np.ndarray) -> np.ndarray | None:
+        """The bone prior's lengths given the stature cue's spine alone (the floor's partner
+        in ``LegLengthFromFloor``: their per-capture leg errors run opposite, -0.88
+        correlated on the validation captures, since the detector's hip height and the
+        stature both regress to the mean body); None without the cue."""
+        prior, L = self.fusion.prior, self.fusion.spine_target_m
+        if prior is None or L is None or self.config.floor.leg_prior_weight <= 0:
+            return None
+        if self._leg_prior_cache is None or self._leg_prior_cache[0] != L:
+            x = np.array(lengths, dtype=float)
+            x[sk.B["spine"]] = L
+            known = np.zeros(len(x), bool)
+            known[sk.B["spine"]] = True
+            self._leg_prior_cache = (L, prior.conditional(x, known))
+        return self._leg_prior_cache[1]
 
     def _spine_target(self, frame: Frame) -> float | None:
         """The spine length the hips are pulled to (``MultiViewFusion.spine_target_m``)."""
