@@ -421,7 +421,9 @@ _LEGS = [(sk.J[f"{s}_hip"], sk.B[f"{s}_thigh"], sk.B[f"{s}_lower_leg"],
 
 
 class LegLengthFromFloor:
-    """Online leg-length scale from the floor contact (:class:`FloorConfig`)."""
+    """Online leg-length scale from the floor contact (:class:`FloorConfig`), mixed with the
+    body model's (``leg_prior_weight``), and the vertical hip move that keeps the lower foot
+    on the floor with the mixed lengths (``hip_shift_m``; docs/pipeline.md)."""
 
     def __init__(self, config: FloorConfig) -> None:
         self.config = config
@@ -432,8 +434,8 @@ class LegLengthFromFloor:
 
         self._s = RunningQuantile(self.config.quantile, self.config.window)
         self.scale = 1.0
-        #: the floor's own scale (``scale`` is it mixed with the prior's 1 by
-        #: ``leg_prior_weight``)
+        #: the floor's own scale (``scale`` is it mixed with the prior's by
+        #: ``FloorConfig.leg_prior_weight``)
         self.floor_scale = 1.0
         #: vertical move of the hips (m) that keeps the lower foot on the floor with
         #: ``scale`` instead of ``floor_scale``; 0 with ``leg_prior_weight`` 0
