@@ -882,8 +882,9 @@ def quantize_orient(onnx_in: str | Path, data_dir, out_dir: str | Path, command:
     if not eval_sets:
         raise InputError(data_dir, "no val or test sequences to evaluate the network on")
     # written under another name until its card is: a stopped run leaves no card-less file
-    partial = quantize_onnx(onnx_in, out / f".{ONNX_NAME}.partial", config)
+    partial = out / f".{ONNX_NAME}.partial"
     try:
+        quantize_onnx(onnx_in, partial, config)
         net_q = OrientationNetwork.from_file(partial)
         result = _quantized_card(net_q, net_f, onnx_in, src_card, cfg, config, eval_sets,
                                  dirs, out, partial, command)
