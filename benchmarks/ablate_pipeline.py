@@ -55,7 +55,9 @@ one (``ReconstructorConfig.orient_net``): does a newly trained network help end 
 ``--skip-clips kick,punch`` leaves captures out (the comparison clips' Bandai-only figure).
 ``--gt-joints arms`` (or ``torso``, ``legs``, ``hips``, ``elbows``, ``wrists``, ``knees``,
 ``ankles``, joint names, comma separated) replaces only those joints' network detections by
-the ground-truth detector's: which joints' detection errors cost the most.
+the ground-truth detector's: which joints' detection errors cost the most. ``--gt-part px``
+(or ``depth``) takes only their true pixels (or only their true ranges), the network's
+visibility kept: which part of a joint's error costs.
 """
 
 from __future__ import annotations
@@ -155,11 +157,27 @@ def joint_indices(spec: str) -> list[int]:
     return out
 
 
-def with_true_joints(det, truth, joints: list[int]):
-    """``det`` with the detections of ``joints`` taken from ``truth`` (both views)."""
-    for a in ("px", "depth", "conf", "visible", "p_head"):
+GT_PARTS = ("all", "px", "depth")
+
+
+def with_true_joints(det, truth, joints: list[int], part: str = "all", rig=None):
+    """``det`` with the detections of ``joints`` taken from ``truth`` (both views).
+
+    ``part``: ``all`` takes everything (pixels, ranges, visibility, confidence); ``px`` only
+    the pixels and ``depth`` only the ranges, the network's visibility kept and ``p_head``
+    back-projected again through ``rig``'s cameras (which error of a joint costs: where it is
+    in the image, or how far)."""
+    if part not in GT_PARTS:
+        raise SystemExit(f"--gt-part must be one of {list(GT_PARTS)}, got {part!r}")
+    if part == "all":
+        for a in ("px", "depth", "conf", "visible", "p_head"):
+            getattr(det, a)[:, :, joints] = getattr(truth, a)[:, :, joints]
+    else:
+        a = "px" if part == "px" else "depth"
         getattr(det, a)[:, :, joints] = getattr(truth, a)[:, :, joints]
-    if det.depth_factor is not None:
+        for v, name in enumerate(("left", "right")):
+            det.p_head[:, v] = back_project(det.px[:, v], det.depth[:, v], rig.camera(name))[1]
+    if det.depth_factor is not None and part != "px":
         det.depth_factor[:, :, joints] = 1.0
     return det
 
@@ -213,7 +231,7 @@ def _split_fractions(parts: set[str]) -> tuple[set[str], dict[str, float]]:
 
 def run_variant(folder: Path, variant: str, method: str, detections: str,
                 gt_joints: str = "", orient_net: str | None = None,
-                skip_clips: tuple[str, ...] = ()) -> dict:
+                skip_clips: tuple[str, ...] = (), gt_part: str = "all") -> dict:
     parts, fractions = _split_fractions(set(variant.split("+")))
     unknown = parts - KNOWN
     if unknown:
@@ -248,7 +266,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
             if gt_joints:
                 noise = GroundTruthNoise(px_sigma=2.0, depth_sigma_m=0.02, seed=1)
                 truth = detect_capture(cap, GroundTruthDetector(noise), progress=False)
-                det = with_true_joints(det, truth, joint_indices(gt_joints))
+                det = with_true_joints(det, truth, joint_indices(gt_joints), gt_part, cap.rig)
         rec = Reconstructor(cap.rig, cfg, fps=cap.fps)
         if "oracle-rw" in parts:
             rec.calib.__class__ = _TrueOffsets
@@ -283,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gt-joints", default="", metavar="GROUPS",
                     help="replace these joints' network detections by ground-truth ones "
                     "(torso, arms, legs, hips, elbows, wrists, knees, ankles or joint names)")
+    ap.add_argument("--gt-part", default="all", choices=list(GT_PARTS),
+                    help="with --gt-joints: take only the true pixels (px) or only the true "
+                    "ranges (depth) of those joints")
     ap.add_argument("--orient-net", default=None, metavar="MODEL.onnx",
                     help="run ours with this orientation network instead of the shipped one")
     ap.add_argument("--skip-clips", default="", metavar="CLIPS",
@@ -305,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         if not model.is_file() or not model.with_suffix(".json").is_file():
             raise SystemExit(f"{model}: detector export (.onnx with its .json card beside it) "
                              "not found")
+    if args.gt_part != "all" and not args.gt_joints:
+        raise SystemExit("--gt-part needs --gt-joints: which joints' pixels or ranges to replace")
     if args.gt_joints and args.detections == "gt":
         raise SystemExit("--gt-joints replaces some joints of the network's detections; "
                          "with --detections gt every joint is already from the ground truth")
@@ -313,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
                      "|---|---|---|\n")
     for v in args.variants.split(","):
         r = run_variant(args.compare_dir, v, args.method, args.detections, args.gt_joints,
-                        args.orient_net, skip)
+                        args.orient_net, skip, args.gt_part)
         out[v] = r
         p, o = r["position_cm"], r["orientation_deg"]
         sys.stdout.write(f"| {v} | {_fmt(p)} | {_fmt(o)} |\n")

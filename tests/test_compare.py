@@ -179,6 +179,53 @@ def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_pat
         ab.run_variant(compared, "base+magic", "ours", "det_fast")
 
 
+def test_ablation_true_pixels_or_ranges_of_some_joints(compared):
+    """``--gt-part``: only the pixels (or only the ranges) of the chosen joints become the
+    truth, the rest of the detections and the network's visibility stay as detected, and the
+    headset-frame points follow the camera model."""
+    import numpy as np
+
+    from egovip import capture as capture_io
+    from egovip.fusion.multiview import backproject
+    from egovip.vision.detector import GroundTruthDetector, detect_capture, load_detections
+
+    ab = _ablate_module()
+    clip = compared / "captures" / "wave"
+    cap = capture_io.load(clip)
+    truth = detect_capture(cap, GroundTruthDetector(), progress=False)
+    hips = ab.joint_indices("hips")
+    others = [j for j in range(13) if j not in hips]
+    for part in ("px", "depth"):
+        det0 = load_detections(clip.parent.parent / "results" / "wave" / "det_fast.npz")
+        det = ab.with_true_joints(load_detections(clip.parent.parent / "results" / "wave"
+                                                  / "det_fast.npz"), truth, hips, part, cap.rig)
+        took, kept = ("px", "depth") if part == "px" else ("depth", "px")
+        np.testing.assert_array_equal(getattr(det, took)[:, :, hips],
+                                      getattr(truth, took)[:, :, hips])
+        np.testing.assert_array_equal(getattr(det, kept), getattr(det0, kept))
+        np.testing.assert_array_equal(det.visible, det0.visible)
+        np.testing.assert_array_equal(det.px[:, :, others], det0.px[:, :, others])
+        np.testing.assert_array_equal(det.depth[:, :, others], det0.depth[:, :, others])
+        for v, name in enumerate(("left", "right")):
+            expect = backproject(cap.rig.camera(name), det.px[:, v, hips], det.depth[:, v, hips])
+            np.testing.assert_allclose(det.p_head[:, v, hips], expect, atol=1e-9)
+        # the true pixels at the detected ranges: each hip point lies on its true ray
+        if part == "px":
+            cam = cap.rig.camera("left")
+            T = cam.T_head_cam
+            c = T[:3, 3]
+            ray = (det.p_head[:, 0, hips] - c) / det.depth[:, 0, hips, None]
+            true_ray = (truth.p_head[:, 0, hips] - c) / truth.depth[:, 0, hips, None]
+            np.testing.assert_allclose(ray, true_ray, atol=1e-6)
+    base = ab.run_variant(compared, "base", "ours", "det_fast")
+    px = ab.run_variant(compared, "base", "ours", "det_fast", gt_joints="hips", gt_part="px")
+    assert px != base
+    with pytest.raises(SystemExit, match="--gt-part must be one of"):
+        ab.with_true_joints(det0, truth, hips, "colour", cap.rig)
+    with pytest.raises(SystemExit, match="needs --gt-joints"):
+        ab.main([str(compared), "--gt-part", "px"])
+
+
 def test_ablation_detections_cache_follows_the_model_and_its_card(tmp_path):
     """A refitted wearer-scale correction (in the card) or retrained weights under the same
     file name must not reuse detections cached for the old ones."""
