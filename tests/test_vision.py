@@ -841,10 +841,16 @@ def test_depth_scale_tip_term_recovers_a_known_bias_of_joints_without_their_tip(
     assert np.allclose(back.tip, scale.tip)
     # The stereo pair: each view's factor has that view's own tip states.
     det.depth_scale = back
-    img = np.ascontiguousarray(read_rgb(src / names[0]))
+    # an image where a fitted tip term is in play (which one depends on the tiny network the
+    # fixture trains, so it is looked up rather than fixed)
+    active = [i for i, o in enumerate(outs)
+              if np.any(back.tip * tip_missing(o[1][0] > det.threshold) != 0)]
+    assert active, "no image of the fixture has a joint whose fitted tip term applies"
+    i = active[0]
+    img = np.ascontiguousarray(read_rgb(src / names[i]))
     L, R = default_rig().camera("left"), default_rig().camera("right")
     out = det.detect_pair(img, np.ascontiguousarray(img[:, ::-1]), L, R, wearer_height=1.85)
-    net_reported = outs[0][1][0] > det.threshold  # both views see the same (mirrored) image
+    net_reported = outs[i][1][0] > det.threshold  # both views see the same (mirrored) image
     f = back.factor(1.85, net_reported)
     assert np.allclose(out.depth_factor[0], f)
     assert np.allclose(out.depth_factor[1], f[sk.JOINT13_MIRROR])
