@@ -37,6 +37,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
   without ``=``; ``leg-prior=0`` is the floor's length alone, as before session 15): the
   legs' length that share from the body model, the rest from the floor, the hips moved to
   keep the foot on the floor.
+* ``balance=W``: ``BalanceConfig.weight`` W instead of the shipped one (``balance=0``: off,
+  as before session 16): the quiet-standing balance prior's pull on the unseen thighs.
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 ``--detections MODEL.onnx`` detects every capture with that detector export first (cached as
@@ -77,7 +79,13 @@ from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
 from egovip.geometry import matrix_to_rotvec, rotvec_to_matrix
 from egovip.paths import weights_digest
-from egovip.pipeline import FloorConfig, Reconstructor, ReconstructorConfig, StatureConfig
+from egovip.pipeline import (
+    BalanceConfig,
+    FloorConfig,
+    Reconstructor,
+    ReconstructorConfig,
+    StatureConfig,
+)
 from egovip.vision.detector import (
     GroundTruthDetector,
     GroundTruthNoise,
@@ -99,7 +107,7 @@ def without_depth_scale(det, rig):
 
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
          "infer", "mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
-         "oracle-thighs", "oracle-spine", "leg-prior"}
+         "oracle-thighs", "oracle-spine", "leg-prior", "balance"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -206,7 +214,7 @@ def cached_detections(folder: Path, clip: Path, cap, detections: str) -> Path:
     return path
 
 
-_FRACTION_PARTS = ("oracle-upper", "oracle-arms", "oracle-thighs", "leg-prior")
+_FRACTION_PARTS = ("oracle-upper", "oracle-arms", "oracle-thighs", "leg-prior", "balance")
 
 
 def _split_fractions(parts: set[str]) -> tuple[set[str], dict[str, float]]:
@@ -249,7 +257,9 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(
             **({"leg_prior_weight": fractions.get("leg-prior", 0.5)} if "leg-prior" in parts
                else {})),
-        stature=StatureConfig(enabled="no-stature" not in parts))
+        stature=StatureConfig(enabled="no-stature" not in parts),
+        balance=BalanceConfig(**({"weight": fractions.get("balance", 0.35)} if "balance" in parts
+                                 else {})))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):
         if clip.name in skip_clips:

@@ -607,3 +607,85 @@ def test_the_floors_hip_move_reaches_the_output_not_the_multiview_step(cap8, gt_
     assert moved.sum() > cap8.n_frames // 2 and not np.any(runs[0.0][2])
     dz = runs[0.28][1][..., 2] - runs[0.28][0][..., 2]  # output hips minus fused hips
     np.testing.assert_allclose(dz[moved], np.repeat(runs[0.28][2][moved, None], 2, 1), atol=2e-3)
+
+
+# -- the quiet-standing balance prior (BalanceConfig) ----------------------------------------
+def _standing_state(knee_seen: bool = False):
+    """A body standing upright facing +y, legs straight down under the hips, arms hanging:
+    the BodyFit state with the knees and ankles placed by forward kinematics."""
+    from egovip.fusion.body_fit import BodyFit
+
+    J = np.full((13, 3), np.nan)
+    J[sk.J["neck"]] = (0.0, 0.0, 1.45)
+    for s, x in (("l", -1.0), ("r", 1.0)):
+        J[sk.J[f"{s}_shoulder"]] = (0.18 * x, 0.0, 1.42)
+        J[sk.J[f"{s}_elbow"]] = (0.20 * x, 0.0, 1.15)
+        J[sk.J[f"{s}_wrist"]] = (0.20 * x, 0.0, 0.91)
+        J[sk.J[f"{s}_hip"]] = (0.10 * x, 0.0, 0.90)
+    valid = np.isfinite(J[:, 0])
+    lengths = sk.DEFAULT_BONE_LENGTHS.copy()
+    if knee_seen:
+        J[sk.J["l_knee"]] = J[sk.J["l_hip"]] - (0, 0, lengths[sk.B["l_thigh"]])
+        valid = np.isfinite(J[:, 0])
+    down = np.broadcast_to([0.0, 0.0, -1.0], (8, 3))
+    rot = sk.frame_from_direction(down, np.broadcast_to(sk.FORWARD, (8, 3)))
+    state = BodyFit().step(J, valid, rot, np.ones(8, bool), lengths)
+    return state, lengths
+
+
+def test_balance_prior_pulls_a_standing_bodys_ankles_toward_the_prior_offset():
+    """Quiet standing (still ankle sensors): the thighs turn about the hips so that the
+    mid-ankle point moves ``weight`` of the way from its offset to ``ankle_offset_m`` (here
+    from 0, ankles under an upright body, to -4.9 cm), ramped in; lengths, lower legs and
+    hips stay; a moving sensor or a seen knee leaves the body as it is."""
+    from egovip.pipeline import BalanceConfig, QuietStandingBalance, upper_body_com
+
+    cfg = BalanceConfig()
+    still_R, still_acc = np.tile(np.eye(3), (2, 1, 1)), np.tile([0.0, 0.0, 9.81], (2, 1))
+    ref, lengths = _standing_state()
+    offset0 = float((ref.joints_world[[11, 12]].mean(0) - upper_body_com(ref.joints_world))[1])
+    assert abs(offset0) < 1e-9  # the arms hang at the shoulders' depth: all at y = 0
+    bal = QuietStandingBalance(cfg, fps=30.0)
+    for t in range(60):
+        state, _ = _standing_state()
+        bal.step(state, still_R, still_acc, lengths)
+        if t < cfg.still_frames - 1:
+            np.testing.assert_array_equal(state.joints_world, ref.joints_world)
+    shift = cfg.weight * (cfg.ankle_offset_m - offset0)
+    assert bal.standing and bal.shift_m == pytest.approx(shift, abs=1e-6)
+    J = state.joints_world
+    for s in "lr":
+        hip, knee, ankle = (sk.J[f"{s}_{n}"] for n in ("hip", "knee", "ankle"))
+        l_th = lengths[sk.B[f"{s}_thigh"]]
+        phi = bal.shift_m / l_th
+        np.testing.assert_allclose(J[hip], ref.joints_world[hip])
+        np.testing.assert_allclose(J[knee] - J[hip], l_th * np.array([0, np.sin(phi), -np.cos(phi)]),
+                                   atol=1e-12)
+        np.testing.assert_allclose(J[ankle] - J[knee], ref.joints_world[ankle] - ref.joints_world[knee],
+                                   atol=1e-12)
+        R = state.bone_rot[sk.LIMB_BONES.index(f"{s}_thigh")]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(R[:, 1], (J[knee] - J[hip]) / l_th, atol=1e-12)
+        np.testing.assert_array_equal(state.bone_rot_all[sk.B[f"{s}_thigh"]], R)
+    # the ankles moved back by the shift (the arms did not move, so the CoM stays)
+    assert float(J[[11, 12]].mean(0)[1]) == pytest.approx(l_th * np.sin(phi), abs=1e-12)
+    assert bal.shift_m < -0.01
+
+    # sensors turning at 3 rad/s: never standing, nothing moves
+    bal = QuietStandingBalance(cfg, fps=30.0)
+    for t in range(30):
+        state, _ = _standing_state()
+        turn = np.tile(sk.frame_from_direction(np.array([0.0, np.sin(0.1 * t), -np.cos(0.1 * t)]),
+                                               sk.FORWARD), (2, 1, 1))
+        bal.step(state, turn, still_acc, lengths)
+        np.testing.assert_array_equal(state.joints_world, ref.joints_world)
+    assert not bal.standing
+    # a knee the cameras saw: its measured position stays, so does the other leg
+    bal = QuietStandingBalance(cfg, fps=30.0)
+    for _ in range(30):
+        seen, _ = _standing_state(knee_seen=True)
+        before = seen.joints_world.copy()
+        bal.step(seen, still_R, still_acc, lengths)
+        np.testing.assert_array_equal(seen.joints_world, before)
+    with pytest.raises(InputError, match=r"BalanceConfig\.weight"):
+        BalanceConfig(weight=1.5)

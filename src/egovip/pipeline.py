@@ -58,7 +58,7 @@ from egovip.fusion.orient_data import (
     UPPER_TIP,
     OrientFeatureBuilder,
 )
-from egovip.geometry import normalize
+from egovip.geometry import normalize, rotvec_to_matrix
 from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
 
 log = logging.getLogger(__name__)
@@ -129,6 +129,53 @@ class FloorConfig:
 
 
 @dataclass(frozen=True)
+class BalanceConfig:
+    """Static balance in quiet standing (egovip addition; docs/pipeline.md).
+
+    While a person stands still, the body's centre of mass is over the feet. The orientation
+    network's thighs carry a posture bias per clip (docs/results.md) that puts the unseen
+    knees and ankles too far forward or back under a standing body. So while both ankle
+    sensors are still (angular rate from their orientations below ``rate_max``, specific
+    force within ``acc_tol`` of g, for ``still_frames`` frames), the mid-ankle point's
+    horizontal offset from the upper body's centre of mass along the heading is pulled the
+    share ``weight`` of the way to ``ankle_offset_m``, by turning both thighs about the
+    hips' lateral axis (the lower legs keep their IMU rotations). The correction ramps in and
+    out at ``ramp`` per frame. ``ours`` only: ``ours8``'s thighs are measured by IMUs.
+
+    The upper-body centre of mass is the mass-weighted mean of head (above the neck), trunk
+    (55 % hips, 45 % neck) and arm segments (de Leva's fractions, rounded: head 0.08, trunk
+    0.50, upper arm 0.028, forearm and hand 0.022), from this frame's joints."""
+
+    weight: float = 0.35
+    """Share of the way from the estimated offset to ``ankle_offset_m`` (0: off). Chosen on
+    the validation captures (docs/results.md)."""
+    ankle_offset_m: float = -0.049
+    """Mid-ankle minus upper-body centre of mass along the heading in quiet standing: the
+    median over the still frames of the 200 training clips (a sixth random body each, the
+    same detector of stillness; spread 5.5 cm), m. Negative: the ankles are behind it (the
+    feet reach forward of the ankle joint)."""
+    rate_max: float = 0.5
+    """Largest angular rate of either ankle sensor, rad/s, for a still frame."""
+    acc_tol: float = 0.8
+    """Largest difference of either ankle sensor's specific force from g, m/s^2."""
+    still_frames: int = 5
+    """Consecutive still frames before the prior applies."""
+    ramp: float = 0.3
+    """Per-frame share by which the applied correction moves toward its target."""
+    max_turn_deg: float = 15.0
+    """Largest thigh turn the prior makes."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.weight <= 1.0:
+            raise InputError("BalanceConfig.weight", f"must be in [0, 1], got {self.weight!r}")
+        if not 0.0 < self.ramp <= 1.0:
+            raise InputError("BalanceConfig.ramp", f"must be in (0, 1], got {self.ramp!r}")
+        if not isinstance(self.still_frames, int) or self.still_frames < 1:
+            raise InputError("BalanceConfig.still_frames",
+                             f"must be a whole number of at least 1, got {self.still_frames!r}")
+
+
+@dataclass(frozen=True)
 class StatureConfig:
     """Hip depth from the wearer's stature (egovip addition; docs/pipeline.md).
 
@@ -178,6 +225,7 @@ class ReconstructorConfig:
     body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
     floor: FloorConfig = field(default_factory=FloorConfig)
     stature: StatureConfig = field(default_factory=StatureConfig)
+    balance: BalanceConfig = field(default_factory=BalanceConfig)
     infer_hidden_middle: bool = False
     """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
     ``tip - l_lower d(R_lower)`` from the lower bone's IMU rotation, so the upper bone has a
@@ -389,6 +437,9 @@ def frame_from_capture(capture, i: int, detection=None, with_images: bool = True
 
 
 _HIPS = np.array([sk.J["l_hip"], sk.J["r_hip"]])
+_ANKLES = np.array([sk.J["l_ankle"], sk.J["r_ankle"]])
+#: the ankle sensors among LOWER_SITES
+_ANKLE_SITES = [LOWER_SITES.index("l_ankle"), LOWER_SITES.index("r_ankle")]
 #: The joints that hang from the hips (moved with them by the floor's hip shift).
 _BELOW_HIPS = [sk.J[n] for n in ("l_knee", "r_knee", "l_ankle", "r_ankle")]
 #: Hip-centre height over the standing headset height of an upright adult, used for the body
@@ -481,6 +532,93 @@ class LegLengthFromFloor:
         return out
 
 
+#: De Leva's segment masses (rounded), for the upper body's centre of mass (BalanceConfig).
+_M_HEAD, _M_TRUNK, _M_UPPER_ARM, _M_FOREARM = 0.08, 0.50, 0.028, 0.022
+_HEAD_ABOVE_NECK = np.array([0.0, 0.0, 0.12])
+_LEG_JOINTS = [(sk.J[f"{s}_hip"], sk.J[f"{s}_knee"], sk.J[f"{s}_ankle"],
+                sk.LIMB_BONES.index(f"{s}_thigh"), sk.B[f"{s}_thigh"]) for s in "lr"]
+_G = 9.81
+
+
+def upper_body_com(joints: np.ndarray) -> np.ndarray:
+    """(3,) centre of mass of head, trunk and arms from the 13 joints (``BalanceConfig``)."""
+    J = np.asarray(joints, float)
+    neck, hips = J[sk.J["neck"]], J[_HIPS].mean(0)
+    c = _M_HEAD * (neck + _HEAD_ABOVE_NECK) + _M_TRUNK * (0.55 * hips + 0.45 * neck)
+    m = _M_HEAD + _M_TRUNK
+    for s in "lr":
+        sh, el, wr = (J[sk.J[f"{s}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
+        c = c + _M_UPPER_ARM * 0.5 * (sh + el) + _M_FOREARM * 0.5 * (el + wr)
+        m += _M_UPPER_ARM + _M_FOREARM
+    return c / m
+
+
+class QuietStandingBalance:
+    """The static-balance prior of :class:`BalanceConfig`: ``step`` detects quiet standing
+    from the ankle sensors and turns the unseen thighs of a :class:`BodyState` in place."""
+
+    def __init__(self, config: BalanceConfig, fps: float) -> None:
+        self.config = config
+        self.fps = float(fps)
+        self.reset()
+
+    def reset(self) -> None:
+        self._R_prev: np.ndarray | None = None
+        self._still = 0
+        #: the forward move of the ankles applied in the last frame (m)
+        self.shift_m = 0.0
+        #: the last frame counted as quiet standing
+        self.standing = False
+
+    def _is_still(self, R_I: np.ndarray, acc: np.ndarray | None) -> bool:
+        cfg = self.config
+        still = acc is not None and bool(np.all(np.isfinite(acc)))
+        if still:
+            still = bool(np.all(np.abs(np.linalg.norm(acc, axis=1) - _G) < cfg.acc_tol))
+        if self._R_prev is not None and still:
+            dR = np.einsum("sji,sjk->sik", self._R_prev, R_I)
+            cos = np.clip((np.trace(dR, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+            still = bool(np.all(np.arccos(cos) * self.fps < cfg.rate_max))
+        else:
+            still = False
+        self._R_prev = np.array(R_I, dtype=float)
+        self._still = self._still + 1 if still else 0
+        return self._still >= cfg.still_frames
+
+    def step(self, state: BodyState, R_I_ankles: np.ndarray, acc_ankles: np.ndarray | None,
+             lengths: np.ndarray) -> None:
+        """``R_I_ankles``: (2, 3, 3) the ankle sensors' reported orientations (l, r);
+        ``acc_ankles``: (2, 3) their specific force. Moves ``state``'s knees, ankles and
+        thigh rotations when the prior applies."""
+        cfg = self.config
+        self.standing = self._is_still(R_I_ankles, acc_ankles)
+        J = state.joints_world
+        legs_free = all(not state.observed[k] and not state.observed[a] and state.bone_valid[b]
+                        for _, k, a, b, _ in _LEG_JOINTS)
+        fwd = np.array([state.root_rot[0, 1], state.root_rot[1, 1], 0.0])
+        if not (legs_free and np.all(np.isfinite(J)) and np.linalg.norm(fwd) > 1e-6):
+            self.shift_m = 0.0
+            return
+        fwd /= np.linalg.norm(fwd)
+        target = 0.0
+        if self.standing:  # this frame's joints carry the network's thighs, uncorrected
+            offset = float((J[_ANKLES].mean(0) - upper_body_com(J)) @ fwd)
+            target = cfg.weight * (cfg.ankle_offset_m - offset)
+        self.shift_m += cfg.ramp * (target - self.shift_m)
+        if abs(self.shift_m) < 1e-6:
+            return
+        right = np.array([fwd[1], -fwd[0], 0.0])
+        for hip, knee, ankle, b, bl in _LEG_JOINTS:
+            phi = np.clip(self.shift_m / max(float(lengths[bl]), 0.1),
+                          -np.radians(cfg.max_turn_deg), np.radians(cfg.max_turn_deg))
+            R = rotvec_to_matrix(right * phi)
+            shank = J[ankle] - J[knee]
+            J[knee] = J[hip] + R @ (J[knee] - J[hip])
+            J[ankle] = J[knee] + shank
+            state.bone_rot[b] = R @ state.bone_rot[b]
+            state.bone_rot_all[sk.LIMB_BONE_IDX[b]] = state.bone_rot[b]
+
+
 class Reconstructor:
     """The online pipeline. ``reset()`` between sequences, ``step(frame) -> BodyState``.
 
@@ -524,6 +662,7 @@ class Reconstructor:
         self.calib = ImuCalibration(mounts, cfg.imu_calib) if mounts else None
         self.body = BodyFit(None, cfg.body_fit)
         self.legs = LegLengthFromFloor(cfg.floor)
+        self.balance = QuietStandingBalance(cfg.balance, fps)
         if cfg.calibration and self.calib is None:
             raise InputError("--calibration-in", f"method {cfg.method!r} has no IMU calibration "
                              "to start from a saved one")
@@ -569,6 +708,7 @@ class Reconstructor:
         self.body.reset()
         self.features.reset()
         self.legs.reset()
+        self.balance.reset()
         self._wearer.reset()
         self._wearer_height: float | None = None
         self._standing_height: float | None = None
@@ -690,13 +830,19 @@ class Reconstructor:
         state = self.body.step(J, fit_valid, bone_rot if bone_given.any() else None,
                                bone_given if bone_given.any() else None, lengths)
         state.observed = state.observed & mv.valid  # an inferred elbow / knee was not seen
+        fused = state.joints_world
+        if self.method == "ours" and imu_res is not None and self.config.balance.weight > 0:
+            fused = state.joints_world.copy()  # BalanceConfig: quiet standing
+            self.balance.step(state, imu_res.R_I[_ANKLE_SITES],
+                              None if acc_used is None else acc_used[_ANKLE_SITES], lengths)
         timings["body_fit"] = (time.perf_counter() - t4) * 1e3
         self._state = state
-        # the multi-view step's previous frame without the floor's hip move, so that the
-        # hips it gives, and the floor scale measured on them, stay the detector's
-        self._prev_fusion = state.joints_world
+        # the multi-view step's previous frame without the floor's hip move (and without
+        # the balance prior's leg turn), so that the hips it gives, and the floor scale
+        # measured on them, stay the detector's
+        self._prev_fusion = fused
         if shift:
-            self._prev_fusion = state.joints_world.copy()
+            self._prev_fusion = fused.copy()
             moved = [*_HIPS, *(j for j in _BELOW_HIPS if not state.observed[j])]
             self._prev_fusion[moved, 2] -= shift
         latency = (time.perf_counter() - t0) * 1e3
