@@ -235,6 +235,17 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
                  "--detections", str(det), "--ignore-detections", " , "]) == 2
     assert "joint names" in capsys.readouterr().err
     assert load_result(every).config["reconstructor"]["ignore_detections"] == []  # kept
+    # --balance-weight: saved with the result; out of [0, 1] a one-line error, nothing written
+    assert load_result(out).config["reconstructor"]["balance"]["weight"] == 0.35
+    assert main(["reconstruct", str(cap8.path), "--out", str(every), "--method", "ours8",
+                 "--detections", str(det), "--no-shape", "--balance-weight", "0"]) == 0
+    assert load_result(every).config["reconstructor"]["balance"]["weight"] == 0.0
+    capsys.readouterr()
+    bad = tmp_path / "bad.npz"
+    assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
+                 "--balance-weight", "1.5"]) == 2
+    err = capsys.readouterr().err
+    assert "--balance-weight" in err and len(err.strip().splitlines()) == 1 and not bad.exists()
 
 
 def test_the_shipped_orientation_network_exists():

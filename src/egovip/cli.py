@@ -304,14 +304,21 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             if args.ignore_detections is not None and args.method == "hg3d":
                 raise InputError("--ignore-detections", "hg3d, the paper's visual baseline, "
                                  "uses every detection")
-            ignore = {}
+            extra = {}
             if args.ignore_detections is not None:
                 names = tuple(n.strip() for n in args.ignore_detections.split(",") if n.strip())
                 if not names:
                     raise InputError("--ignore-detections", "give joint names (comma "
                                      "separated) or 'none'")
-                ignore["ignore_detections"] = () if [n.lower() for n in names] == ["none"] else names
-            cfg = ReconstructorConfig(method=args.method, detector=args.detector, **ignore,
+                extra["ignore_detections"] = () if [n.lower() for n in names] == ["none"] else names
+            if args.balance_weight is not None:
+                from egovip.pipeline import BalanceConfig
+
+                if not 0.0 <= args.balance_weight <= 1.0:
+                    raise InputError("--balance-weight", "must be in [0, 1] (0: off), got "
+                                     f"{args.balance_weight!r}")
+                extra["balance"] = BalanceConfig(weight=args.balance_weight)
+            cfg = ReconstructorConfig(method=args.method, detector=args.detector, **extra,
                                       orient_net=args.orient_net, detector_threads=args.threads,
                                       orient_mirror=args.orient_mirror,
                                       calibration_passes=args.calibration_passes,
@@ -736,6 +743,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--orient-mirror", action="store_true",
                     help="also run the orientation network on the mirrored window and average "
                          "(0.2-0.9 ms more a frame; docs/orient_net.md)")
+    rc.add_argument("--balance-weight", type=float, default=None, metavar="W",
+                    help="ours: the quiet-standing balance prior's pull on the unseen thighs, "
+                         "0-1 (default 0.35; 0: off, the paper's method; docs/pipeline.md)")
     rc.add_argument("--ignore-detections", default=None, metavar="JOINTS",
                     help="joints whose detections ours/ours8 do not use, comma separated, or "
                          "'none' for all of them (default: l_ankle,r_ankle; docs/pipeline.md)")
