@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,7 +59,7 @@ from egovip.fusion.orient_data import (
     UPPER_TIP,
     OrientFeatureBuilder,
 )
-from egovip.geometry import normalize, rotvec_to_matrix
+from egovip.geometry import normalize
 from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
 
 log = logging.getLogger(__name__)
@@ -540,17 +541,38 @@ _LEG_JOINTS = [(sk.J[f"{s}_hip"], sk.J[f"{s}_knee"], sk.J[f"{s}_ankle"],
 _G = 9.81
 
 
-def upper_body_com(joints: np.ndarray) -> np.ndarray:
-    """(3,) centre of mass of head, trunk and arms from the 13 joints (``BalanceConfig``)."""
-    J = np.asarray(joints, float)
-    neck, hips = J[sk.J["neck"]], J[_HIPS].mean(0)
-    c = _M_HEAD * (neck + _HEAD_ABOVE_NECK) + _M_TRUNK * (0.55 * hips + 0.45 * neck)
-    m = _M_HEAD + _M_TRUNK
+def _upper_body_weights() -> np.ndarray:
+    """(13,) weights of the joints in the upper body's centre of mass (``upper_body_com``):
+    head at the neck, trunk 55 % hips and 45 % neck, each arm segment at its midpoint."""
+    w = np.zeros(sk.K)
+    w[sk.J["neck"]] += _M_HEAD + 0.45 * _M_TRUNK
+    w[_HIPS] += 0.55 * _M_TRUNK / 2
     for s in "lr":
-        sh, el, wr = (J[sk.J[f"{s}_{n}"]] for n in ("shoulder", "elbow", "wrist"))
-        c = c + _M_UPPER_ARM * 0.5 * (sh + el) + _M_FOREARM * 0.5 * (el + wr)
-        m += _M_UPPER_ARM + _M_FOREARM
-    return c / m
+        w[sk.J[f"{s}_shoulder"]] += 0.5 * _M_UPPER_ARM
+        w[sk.J[f"{s}_elbow"]] += 0.5 * (_M_UPPER_ARM + _M_FOREARM)
+        w[sk.J[f"{s}_wrist"]] += 0.5 * _M_FOREARM
+    return w
+
+
+_UPPER_W = _upper_body_weights()
+_UPPER_M = float(_UPPER_W.sum())  # head + trunk + both arms
+
+
+def upper_body_com(joints: np.ndarray) -> np.ndarray:
+    """(3,) centre of mass of head (``_HEAD_ABOVE_NECK`` above the neck), trunk and arms from
+    the 13 joints (``BalanceConfig``)."""
+    J = np.asarray(joints, float)
+    return (_UPPER_W @ J[:sk.K] + _M_HEAD * _HEAD_ABOVE_NECK) / _UPPER_M
+
+
+def _axis_rotation(axis, phi: float) -> np.ndarray:
+    """Rotation by ``phi`` about the unit ``axis`` (Rodrigues, in scalars: called per frame)."""
+    x, y, z = (float(v) for v in axis)
+    c, sn = math.cos(phi), math.sin(phi)
+    t = 1.0 - c
+    return np.array([[c + t * x * x, t * x * y - sn * z, t * x * z + sn * y],
+                     [t * x * y + sn * z, c + t * y * y, t * y * z - sn * x],
+                     [t * x * z - sn * y, t * y * z + sn * x, c + t * z * z]])
 
 
 class QuietStandingBalance:
@@ -572,16 +594,24 @@ class QuietStandingBalance:
 
     def _is_still(self, R_I: np.ndarray, acc: np.ndarray | None) -> bool:
         cfg = self.config
-        still = acc is not None and bool(np.all(np.isfinite(acc)))
+        still = acc is not None
         if still:
-            still = bool(np.all(np.abs(np.linalg.norm(acc, axis=1) - _G) < cfg.acc_tol))
+            for x, y, z in np.asarray(acc, float).tolist():
+                f = math.sqrt(x * x + y * y + z * z)
+                if not (math.isfinite(f) and abs(f - _G) < cfg.acc_tol):
+                    still = False
+                    break
+        R_I = np.array(R_I, dtype=float)
         if self._R_prev is not None and still:
-            dR = np.einsum("sji,sjk->sik", self._R_prev, R_I)
-            cos = np.clip((np.trace(dR, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-            still = bool(np.all(np.arccos(cos) * self.fps < cfg.rate_max))
+            # the angle of R_prev^T R_I from its trace, sum(R_prev * R_I)
+            for tr in (self._R_prev * R_I).reshape(len(R_I), 9).sum(axis=1).tolist():
+                cos = min(max((tr - 1.0) / 2.0, -1.0), 1.0)
+                if not math.acos(cos) * self.fps < cfg.rate_max:
+                    still = False
+                    break
         else:
             still = False
-        self._R_prev = np.array(R_I, dtype=float)
+        self._R_prev = R_I
         self._still = self._still + 1 if still else 0
         return self._still >= cfg.still_frames
 
@@ -595,23 +625,25 @@ class QuietStandingBalance:
         J = state.joints_world
         legs_free = all(not state.observed[k] and not state.observed[a] and state.bone_valid[b]
                         for _, k, a, b, _ in _LEG_JOINTS)
-        fwd = np.array([state.root_rot[0, 1], state.root_rot[1, 1], 0.0])
-        if not (legs_free and np.all(np.isfinite(J)) and np.linalg.norm(fwd) > 1e-6):
+        fx, fy = float(state.root_rot[0, 1]), float(state.root_rot[1, 1])
+        n = math.hypot(fx, fy)
+        if not (legs_free and n > 1e-6 and np.isfinite(J).all()):
             self.shift_m = 0.0
             return
-        fwd /= np.linalg.norm(fwd)
+        fx, fy = fx / n, fy / n
         target = 0.0
         if self.standing:  # this frame's joints carry the network's thighs, uncorrected
-            offset = float((J[_ANKLES].mean(0) - upper_body_com(J)) @ fwd)
+            d = 0.5 * (J[_ANKLES[0]] + J[_ANKLES[1]]) - upper_body_com(J)
+            offset = float(d[0]) * fx + float(d[1]) * fy
             target = cfg.weight * (cfg.ankle_offset_m - offset)
         self.shift_m += cfg.ramp * (target - self.shift_m)
         if abs(self.shift_m) < 1e-6:
             return
-        right = np.array([fwd[1], -fwd[0], 0.0])
+        right = (fy, -fx, 0.0)
+        limit = math.radians(cfg.max_turn_deg)
         for hip, knee, ankle, b, bl in _LEG_JOINTS:
-            phi = np.clip(self.shift_m / max(float(lengths[bl]), 0.1),
-                          -np.radians(cfg.max_turn_deg), np.radians(cfg.max_turn_deg))
-            R = rotvec_to_matrix(right * phi)
+            phi = min(max(self.shift_m / max(float(lengths[bl]), 0.1), -limit), limit)
+            R = _axis_rotation(right, phi)
             shank = J[ankle] - J[knee]
             J[knee] = J[hip] + R @ (J[knee] - J[hip])
             J[ankle] = J[knee] + shank
