@@ -53,6 +53,23 @@ def test_conditional_mean_is_the_gaussian_oracle():
     np.testing.assert_allclose(none, prior.mean_lengths)
 
 
+def test_conditional_on_one_bone_equals_the_general_conditional():
+    """The closed form for one known bone (used per frame with the stature cue's spine)
+    gives what ``conditional`` gives with only that bone known, for every bone of the
+    shipped prior; a bad length gives the population mean."""
+    prior = BoneLengthPrior.from_file(default_bone_prior_path())
+    rng = np.random.default_rng(1)
+    for b in range(N):
+        for length in rng.uniform(0.5, 1.5, 3) * prior.mean_lengths[b]:
+            x = np.full(N, np.nan)
+            x[b] = length
+            known = np.zeros(N, bool)
+            known[b] = True
+            np.testing.assert_allclose(prior.conditional_on_bone(b, length),
+                                       prior.conditional(x, known), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(prior.conditional_on_bone(0, float("nan")), prior.mean_lengths)
+
+
 def test_prior_file_round_trip_and_bad_files(tmp_path):
     prior = prior_from_lengths(np.exp(np.random.default_rng(1).normal(-1, 0.1, (50, N))))
     back = BoneLengthPrior.from_file(prior.save(tmp_path / "p.json"))

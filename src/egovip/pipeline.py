@@ -922,11 +922,7 @@ class Reconstructor:
         if prior is None or L is None or self.config.floor.leg_prior_weight <= 0:
             return None
         if self._leg_prior_cache is None or self._leg_prior_cache[0] != L:
-            x = np.array(lengths, dtype=float)
-            x[sk.B["spine"]] = L
-            known = np.zeros(len(x), bool)
-            known[sk.B["spine"]] = True
-            self._leg_prior_cache = (L, prior.conditional(x, known))
+            self._leg_prior_cache = (L, prior.conditional_on_bone(sk.B["spine"], L))
         return self._leg_prior_cache[1]
 
     def _spine_target(self, frame: Frame) -> float | None:

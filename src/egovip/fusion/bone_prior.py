@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,6 +87,19 @@ class BoneLengthPrior:
         S_oo = S[np.ix_(k, k)] + self.ridge * np.eye(int(k.sum()))
         y = np.linalg.solve(S_oo, np.log(x[k]) - mu[k])
         out[u] = np.exp(mu[u] + S[np.ix_(u, k)] @ y)
+        return out
+
+    def conditional_on_bone(self, bone: int, length_m: float) -> np.ndarray:
+        """(16,) every bone's conditional mean given one bone's length alone: what
+        ``conditional`` gives with only ``bone`` known, in closed form (a one-variable
+        Gaussian condition is linear in its log value), for per-frame use."""
+        mu = np.asarray(self.mean_log, float)
+        S = np.asarray(self.cov_log, float)
+        if not (np.isfinite(length_m) and length_m > 0):
+            return np.exp(mu)
+        gain = S[:, bone] / (S[bone, bone] + self.ridge)
+        out = np.exp(mu + gain * (math.log(length_m) - mu[bone]))
+        out[bone] = length_m
         return out
 
     def spine_from_head_height(self, head_height_m: float) -> float | None:
