@@ -14,6 +14,8 @@ Per frame (``Reconstructor.step``, online: one frame in, one pose out, no future
    ``ours8`` (paper 5) nor ``hg3d``.
 5. **Body fit** (4.6, eq. 4 and 14): orientation correction, forward kinematics of unseen
    joints, shape (``fusion.BodyFit``) -> :class:`~egovip.fusion.BodyState`.
+6. **Quiet standing** (egovip addition, ``ours``; :class:`BalanceConfig`): while both ankle
+   sensors are still, the unseen thighs turn so that the body stands over its feet.
 
 Methods (``ReconstructorConfig.method``):
 
