@@ -258,8 +258,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
             **({"leg_prior_weight": fractions.get("leg-prior", 0.5)} if "leg-prior" in parts
                else {})),
         stature=StatureConfig(enabled="no-stature" not in parts),
-        balance=BalanceConfig(**({"weight": fractions.get("balance", 0.35)} if "balance" in parts
-                                 else {})))
+        balance=BalanceConfig(weight=fractions.get("balance", BalanceConfig.weight)))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):
         if clip.name in skip_clips:

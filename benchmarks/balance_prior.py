@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from egovip import skeleton as sk
-from egovip.errors import load_npz
+from egovip.errors import InputError, load_npz
 from egovip.geometry import quat_wxyz_to_matrix
 from egovip.pipeline import BalanceConfig, QuietStandingBalance, upper_body_com
 
@@ -30,7 +30,13 @@ _ANKLES = [sk.J["l_ankle"], sk.J["r_ankle"]]
 def sequence_offsets(path: Path, config: BalanceConfig) -> tuple[np.ndarray, np.ndarray]:
     """(offsets at the frames called standing, (called, truly still) flags per frame)."""
     a = load_npz(path, "sequence file")
+    missing = [k for k in ("imu_sites", "imu_quat", "imu_acc", "gt_joints", "gt_root_rot", "fps")
+               if k not in a]
+    if missing:
+        raise InputError(path, f"not an egovip dataset sequence: lacks {', '.join(missing)}")
     sites = [str(s) for s in a["imu_sites"]]
+    if "l_ankle" not in sites or "r_ankle" not in sites:
+        raise InputError(path, f"has no ankle sensors (sites {sites})")
     idx = [sites.index("l_ankle"), sites.index("r_ankle")]
     fps = float(a["fps"])
     J = a["gt_joints"]
@@ -59,7 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     config = BalanceConfig()
     offs, flags = [], []
     for f in files:
-        o, fl = sequence_offsets(f, config)
+        try:
+            o, fl = sequence_offsets(f, config)
+        except InputError as e:
+            raise SystemExit(f"balance_prior: {e}") from None
         offs.append(o)
         flags.append(fl)
     o, fl = np.concatenate(offs), np.concatenate(flags)

@@ -237,15 +237,18 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert load_result(every).config["reconstructor"]["ignore_detections"] == []  # kept
     # --balance-weight: saved with the result; out of [0, 1] a one-line error, nothing written
     assert load_result(out).config["reconstructor"]["balance"]["weight"] == 0.35
-    assert main(["reconstruct", str(cap8.path), "--out", str(every), "--method", "ours8",
+    off = tmp_path / "off.npz"
+    assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
                  "--detections", str(det), "--no-shape", "--balance-weight", "0"]) == 0
-    assert load_result(every).config["reconstructor"]["balance"]["weight"] == 0.0
+    assert load_result(off).config["reconstructor"]["balance"]["weight"] == 0.0
     capsys.readouterr()
     bad = tmp_path / "bad.npz"
-    assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
-                 "--balance-weight", "1.5"]) == 2
-    err = capsys.readouterr().err
-    assert "--balance-weight" in err and len(err.strip().splitlines()) == 1 and not bad.exists()
+    for method, value in (("ours", "1.5"), ("ours", "nan"), ("ours8", "0.5")):
+        assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
+                     "--method", method, "--balance-weight", value]) == 2
+        err = capsys.readouterr().err
+        assert "--balance-weight" in err and len(err.strip().splitlines()) == 1, (method, value)
+        assert not bad.exists()
 
 
 def test_the_shipped_orientation_network_exists():
@@ -700,3 +703,7 @@ def test_balance_prior_pulls_a_standing_bodys_ankles_toward_the_prior_offset():
         np.testing.assert_array_equal(seen.joints_world, before)
     with pytest.raises(InputError, match=r"BalanceConfig\.weight"):
         BalanceConfig(weight=1.5)
+    for bad_field in ({"rate_max": 0.0}, {"acc_tol": float("nan")}, {"ankle_offset_m": float("inf")},
+                      {"max_turn_deg": -1.0}, {"still_frames": 0}, {"ramp": 0.0}):
+        with pytest.raises(InputError, match=r"BalanceConfig\." + next(iter(bad_field))):
+            BalanceConfig(**bad_field)

@@ -314,6 +314,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             if args.balance_weight is not None:
                 from egovip.pipeline import BalanceConfig
 
+                if args.method != "ours":
+                    raise InputError("--balance-weight", f"only for --method ours (method "
+                                     f"{args.method!r} takes no balance prior)")
                 if not 0.0 <= args.balance_weight <= 1.0:
                     raise InputError("--balance-weight", "must be in [0, 1] (0: off), got "
                                      f"{args.balance_weight!r}")

@@ -176,6 +176,14 @@ class BalanceConfig:
         if not isinstance(self.still_frames, int) or self.still_frames < 1:
             raise InputError("BalanceConfig.still_frames",
                              f"must be a whole number of at least 1, got {self.still_frames!r}")
+        for name in ("rate_max", "acc_tol", "max_turn_deg"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"BalanceConfig.{name}", f"must be a positive number, got {v!r}")
+        if not (isinstance(self.ankle_offset_m, (int, float))
+                and math.isfinite(self.ankle_offset_m)):
+            raise InputError("BalanceConfig.ankle_offset_m",
+                             f"must be a finite number, got {self.ankle_offset_m!r}")
 
 
 @dataclass(frozen=True)
