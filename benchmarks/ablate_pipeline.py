@@ -39,6 +39,9 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
   keep the foot on the floor.
 * ``balance=W``: ``BalanceConfig.weight`` W instead of the shipped one (``balance=0``: off,
   as before session 16): the quiet-standing balance prior's pull on the unseen thighs.
+* ``no-wrist-track``: without the wrist IMUs bridging the detector's arm gaps (as before
+  session 17; ``WristTrackConfig``). ``wrist.FIELD=V``: that ``WristTrackConfig`` field V
+  instead (``wrist.net_std_m=0.03``).
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 ``--detections MODEL.onnx`` detects every capture with that detector export first (cached as
@@ -65,6 +68,7 @@ visibility kept: which part of a joint's error costs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -77,6 +81,7 @@ from egovip.evaluate import frame_errors, summarize
 from egovip.fusion.imu_calib import ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
+from egovip.fusion.wrist_track import WristTrackConfig
 from egovip.geometry import matrix_to_rotvec, rotvec_to_matrix
 from egovip.paths import weights_digest
 from egovip.pipeline import (
@@ -107,7 +112,7 @@ def without_depth_scale(det, rig):
 
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
          "infer", "mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
-         "oracle-thighs", "oracle-spine", "leg-prior", "balance"}
+         "oracle-thighs", "oracle-spine", "leg-prior", "balance", "no-wrist-track"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -237,10 +242,28 @@ def _split_fractions(parts: set[str]) -> tuple[set[str], dict[str, float]]:
     return names, fractions
 
 
+def _wrist_fields(parts: set[str]) -> dict:
+    """``wrist.max_gap=10`` -> ``{"max_gap": 10}`` (``WristTrackConfig`` fields)."""
+    names = {f.name: f.type for f in dataclasses.fields(WristTrackConfig)}
+    out = {}
+    for p in parts:
+        key, sep, value = p.removeprefix("wrist.").partition("=")
+        if not sep or key not in names or key == "enabled":
+            raise SystemExit(f"variant part {p!r}: use wrist.FIELD=V with FIELD one of "
+                             f"{', '.join(n for n in names if n != 'enabled')}")
+        try:
+            out[key] = int(value) if names[key] in (int, "int") else float(value)
+        except ValueError:
+            raise SystemExit(f"variant part {p!r}: {value!r} is not a number") from None
+    return out
+
+
 def run_variant(folder: Path, variant: str, method: str, detections: str,
                 gt_joints: str = "", orient_net: str | None = None,
                 skip_clips: tuple[str, ...] = (), gt_part: str = "all") -> dict:
-    parts, fractions = _split_fractions(set(variant.split("+")))
+    all_parts = set(variant.split("+"))
+    wrist = _wrist_fields({p for p in all_parts if p.startswith("wrist.")})
+    parts, fractions = _split_fractions(all_parts - {p for p in all_parts if p.startswith("wrist.")})
     unknown = parts - KNOWN
     if unknown:
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
@@ -258,7 +281,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
             **({"leg_prior_weight": fractions.get("leg-prior", 0.5)} if "leg-prior" in parts
                else {})),
         stature=StatureConfig(enabled="no-stature" not in parts),
-        balance=BalanceConfig(weight=fractions.get("balance", BalanceConfig.weight)))
+        balance=BalanceConfig(weight=fractions.get("balance", BalanceConfig.weight)),
+        wrist_track=WristTrackConfig(enabled="no-wrist-track" not in parts, **wrist))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):
         if clip.name in skip_clips:

@@ -61,6 +61,7 @@ from egovip.fusion.orient_data import (
     UPPER_TIP,
     OrientFeatureBuilder,
 )
+from egovip.fusion.wrist_track import WristTrackConfig, WristTracker
 from egovip.geometry import normalize
 from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
 
@@ -237,6 +238,9 @@ class ReconstructorConfig:
     floor: FloorConfig = field(default_factory=FloorConfig)
     stature: StatureConfig = field(default_factory=StatureConfig)
     balance: BalanceConfig = field(default_factory=BalanceConfig)
+    wrist_track: WristTrackConfig = field(default_factory=WristTrackConfig)
+    """``ours``: the wrist IMUs bridge the detector's gaps in the arms (egovip addition,
+    ``egovip.fusion.wrist_track``, docs/pipeline.md)."""
     infer_hidden_middle: bool = False
     """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
     ``tip - l_lower d(R_lower)`` from the lower bone's IMU rotation, so the upper bone has a
@@ -449,6 +453,11 @@ def frame_from_capture(capture, i: int, detection=None, with_images: bool = True
 
 _HIPS = np.array([sk.J["l_hip"], sk.J["r_hip"]])
 _ANKLES = np.array([sk.J["l_ankle"], sk.J["r_ankle"]])
+_WRISTS = np.array([sk.J["l_wrist"], sk.J["r_wrist"]])
+_ELBOWS = np.array([sk.J["l_elbow"], sk.J["r_elbow"]])
+_SHOULDERS = np.array([sk.J["l_shoulder"], sk.J["r_shoulder"]])
+_FOREARM_BONES = np.array([sk.B["l_forearm"], sk.B["r_forearm"]])
+_UPPER_ARM_BONES = np.array([sk.B["l_upper_arm"], sk.B["r_upper_arm"]])
 #: the ankle sensors among LOWER_SITES
 _ANKLE_SITES = [LOWER_SITES.index("l_ankle"), LOWER_SITES.index("r_ankle")]
 #: The joints that hang from the hips (moved with them by the floor's hip shift).
@@ -705,6 +714,8 @@ class Reconstructor:
         self.body = BodyFit(None, cfg.body_fit)
         self.legs = LegLengthFromFloor(cfg.floor)
         self.balance = QuietStandingBalance(cfg.balance, fps)
+        self.wrists = (WristTracker(cfg.wrist_track, mounts[:2], fps)
+                       if cfg.method == "ours" and cfg.wrist_track.enabled else None)
         if cfg.calibration and self.calib is None:
             raise InputError("--calibration-in", f"method {cfg.method!r} has no IMU calibration "
                              "to start from a saved one")
@@ -751,6 +762,8 @@ class Reconstructor:
         self.features.reset()
         self.legs.reset()
         self.balance.reset()
+        if self.wrists is not None:
+            self.wrists.reset()
         self._wearer.reset()
         self._wearer_height: float | None = None
         self._standing_height: float | None = None
@@ -855,6 +868,12 @@ class Reconstructor:
                                        d_up, seen, **self._body_cues(frame, J, mv.valid))
                 upper = self._orient.step(x, self._R_root)
                 bone_rot[UPPER_LIMB_IDX] = upper
+                if self.wrists is not None:  # WristTrackConfig: the IMU over detector gaps
+                    bl = mv.bone_lengths
+                    bone_rot[UPPER_LIMB_IDX[:2]] = self.wrists.step(
+                        a_world[:2], imu_res.R_world_bone[:2], J[_WRISTS], mv.valid[_WRISTS],
+                        mv.valid[_ELBOWS], J[_SHOULDERS], bl[_FOREARM_BONES],
+                        bl[_UPPER_ARM_BONES], upper[:2])
                 bone_given[UPPER_LIMB_IDX] = True
                 timings["orient_net"] = (time.perf_counter() - t3) * 1e3
         t4 = time.perf_counter()
