@@ -249,6 +249,17 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
         err = capsys.readouterr().err
         assert "--balance-weight" in err and len(err.strip().splitlines()) == 1, (method, value)
         assert not bad.exists()
+    # --no-wrist-track: saved with the result; for ours only
+    assert load_result(out).config["reconstructor"]["wrist_track"]["enabled"] is True
+    assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
+                 "--detections", str(det), "--no-shape", "--no-wrist-track"]) == 0
+    assert load_result(off).config["reconstructor"]["wrist_track"]["enabled"] is False
+    capsys.readouterr()
+    assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
+                 "--method", "ours8", "--no-wrist-track"]) == 2
+    err = capsys.readouterr().err
+    assert "--no-wrist-track" in err and len(err.strip().splitlines()) == 1
+    assert not bad.exists()
 
 
 def test_the_shipped_orientation_network_exists():
@@ -707,3 +718,46 @@ def test_balance_prior_pulls_a_standing_bodys_ankles_toward_the_prior_offset():
                       {"max_turn_deg": -1.0}, {"still_frames": 0}, {"ramp": 0.0}):
         with pytest.raises(InputError, match=r"BalanceConfig\." + next(iter(bad_field))):
             BalanceConfig(**bad_field)
+
+
+# -- the wrist IMUs over the detector's arm gaps (WristTrackConfig) -----------------------------
+
+
+def test_wrist_imus_bridge_the_arms_a_detector_loses_in_a_punch(tmp_path):
+    """The built-in straight punches, detections from the ground truth, but both arm joints
+    dropped whenever the wrist is outside the field of view (what the shipped detector does
+    on the comparison clips' punch, docs/results.md). The wrist IMUs bring the lost arms
+    closer than the orientation network alone, with the online calibration and with the
+    true one; frames before the first gap are the same either way."""
+    from egovip import capture
+    from egovip.fusion.wrist_track import WristTrackConfig
+    from egovip.motion import load_any
+    from egovip.sim.synth import SynthConfig, synthesize
+
+    out = tmp_path / "punch"
+    synthesize(load_any("punch"), out, SynthConfig(seconds=3.0, seed=4, imus=4, lod="low",
+                                                   image_format="jpg"))
+    cap = capture.load(out)
+    gt = cap.groundtruth
+    det = detect_capture(cap, GroundTruthDetector(), progress=False)
+    outside = (np.asarray(gt["visibility"]) == 2).all(axis=1)  # (T, 13), in both views
+    hide = np.zeros(det.visible.shape[::2], bool)  # (T, 13)
+    for elbow, wrist in ((sk.J["l_elbow"], sk.J["l_wrist"]), (sk.J["r_elbow"], sk.J["r_wrist"])):
+        hide[outside[:, wrist], elbow] = hide[outside[:, wrist], wrist] = True
+    assert hide.any(axis=0).sum() == 4 and hide.sum() >= 30  # both arms leave the view
+    vis = det.visible & ~hide[:, None, :]
+    det = Detections(det.px, det.depth, det.conf, vis, det.p_head, det.latency_ms, "gaps")
+    errors = {}
+    for on in (True, False):
+        rec = Reconstructor(cap.rig, _config("ours", wrist_track=WristTrackConfig(enabled=on)),
+                            fps=cap.fps)
+        res = rec.run(cap, detections=det, progress=False)
+        errors[on] = np.linalg.norm(res.joints - gt["joints"], axis=-1)
+        if on:
+            first = int(np.flatnonzero(hide.any(axis=1))[0])
+            joints_on = res.joints[:first]
+        else:
+            np.testing.assert_array_equal(res.joints[:first], joints_on)
+    lost_on, lost_off = errors[True][hide].mean(), errors[False][hide].mean()
+    assert lost_on < 0.92 * lost_off, (lost_on, lost_off)  # measured 17.9 against 20.7 cm
+    assert errors[True].mean() < errors[False].mean()

@@ -321,6 +321,13 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                     raise InputError("--balance-weight", "must be in [0, 1] (0: off), got "
                                      f"{args.balance_weight!r}")
                 extra["balance"] = BalanceConfig(weight=args.balance_weight)
+            if args.no_wrist_track:
+                from egovip.fusion.wrist_track import WristTrackConfig
+
+                if args.method != "ours":
+                    raise InputError("--no-wrist-track", f"only for --method ours (method "
+                                     f"{args.method!r} does not track the wrists)")
+                extra["wrist_track"] = WristTrackConfig(enabled=False)
             cfg = ReconstructorConfig(method=args.method, detector=args.detector, **extra,
                                       orient_net=args.orient_net, detector_threads=args.threads,
                                       orient_mirror=args.orient_mirror,
@@ -749,6 +756,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--balance-weight", type=float, default=None, metavar="W",
                     help="ours: the quiet-standing balance prior's pull on the unseen thighs, "
                          "0-1 (default 0.35; 0: off, the paper's method; docs/pipeline.md)")
+    rc.add_argument("--no-wrist-track", action="store_true",
+                    help="ours: the orientation network's upper arms alone, without the wrist "
+                         "IMUs bridging the detector's gaps (the paper; docs/pipeline.md)")
     rc.add_argument("--ignore-detections", default=None, metavar="JOINTS",
                     help="joints whose detections ours/ours8 do not use, comma separated, or "
                          "'none' for all of them (default: l_ankle,r_ankle; docs/pipeline.md)")

@@ -50,9 +50,6 @@ import numpy as np
 
 from egovip.errors import InputError
 
-#: Unit direction of a bone in its own frame (skeleton space: +y toward the tip).
-_BONE_AXIS = np.array([0.0, 1.0, 0.0])
-
 
 @dataclass
 class WristTrackConfig:
@@ -80,9 +77,16 @@ class WristTrackConfig:
     """Frames a gap may last before the track ends."""
     min_seen: int = 5
     """Seen frames a track needs before it may place an arm."""
+    drift_horizon: int = 8
+    """Frames of the open-loop shadow track that measures the filter's own drift."""
+    drift_prior_m: float = 0.01
+    """The drift (m per frame and axis) assumed before the first measurement of it."""
+    drift_rate: float = 0.3
+    """Weight of a new drift sample in its running mean."""
 
     def __post_init__(self) -> None:
-        for name in ("meas_std_m", "acc_std_min", "bias_std0", "vel_std0", "net_std_m"):
+        for name in ("meas_std_m", "acc_std_min", "bias_std0", "vel_std0", "net_std_m",
+                     "drift_prior_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise InputError(f"WristTrackConfig.{name}", f"must be a positive number, got {v!r}")
@@ -90,23 +94,29 @@ class WristTrackConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise InputError(f"WristTrackConfig.{name}", f"must be a number >= 0, got {v!r}")
-        for name in ("max_gap", "min_seen"):
+        if not (isinstance(self.drift_rate, int | float) and 0 < self.drift_rate <= 1):
+            raise InputError("WristTrackConfig.drift_rate", f"must be in (0, 1], got {self.drift_rate!r}")
+        for name in ("max_gap", "min_seen", "drift_horizon"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"WristTrackConfig.{name}", f"must be an integer >= 1, got {v!r}")
 
 
-def _turn_toward(R: np.ndarray, d_from: np.ndarray, d_to: np.ndarray) -> np.ndarray:
-    """``R`` turned by the smallest rotation taking the unit ``d_from`` to the unit ``d_to``."""
-    axis = np.cross(d_from, d_to)
-    s = float(np.linalg.norm(axis))
-    c = float(d_from @ d_to)
+def _turn_toward(R: list, d_from: list, d_to: list) -> list:
+    """``R`` (3 x 3 nested lists) turned by the smallest rotation taking the unit ``d_from``
+    to the unit ``d_to`` (Rodrigues)."""
+    ax = (d_from[1] * d_to[2] - d_from[2] * d_to[1], d_from[2] * d_to[0] - d_from[0] * d_to[2],
+          d_from[0] * d_to[1] - d_from[1] * d_to[0])
+    s = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
     if s < 1e-9:
         return R  # parallel (antiparallel cannot come from a blend with w < 1)
-    k = axis / s
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    turn = np.eye(3) + s * K + (1.0 - c) * (K @ K)
-    return turn @ R
+    c = d_from[0] * d_to[0] + d_from[1] * d_to[1] + d_from[2] * d_to[2]
+    x, y, z = ax[0] / s, ax[1] / s, ax[2] / s
+    t = 1.0 - c
+    T = ((c + t * x * x, t * x * y - s * z, t * x * z + s * y),
+         (t * x * y + s * z, c + t * y * y, t * y * z - s * x),
+         (t * x * z - s * y, t * y * z + s * x, c + t * z * z))
+    return [[sum(T[r][k] * R[k][col] for k in range(3)) for col in range(3)] for r in range(3)]
 
 
 class WristTracker:
@@ -116,6 +126,9 @@ class WristTracker:
         config: the settings.
         mounts: the two wrist sensors' ``ImuMount`` (l, r): their lever arm.
         fps: frame rate.
+
+    The filter runs on Python floats (the 3 x 3 covariance as its six entries): numpy's
+    per-call overhead on 3-vectors would cost several times the arithmetic.
     """
 
     def __init__(self, config: WristTrackConfig, mounts, fps: float) -> None:
@@ -123,29 +136,78 @@ class WristTracker:
             raise InputError("WristTracker mounts", f"needs the two wrist sensors, got {len(mounts)}")
         self.config = config
         self.dt = 1.0 / float(fps)
-        self._frac = np.array([float(m.offset_frac) for m in mounts])
-        self._radial = np.stack([np.asarray(m.radial_dir_bone, float) * float(m.radial_offset_m)
-                                 for m in mounts])
-        dt = self.dt
-        self._F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        self._G = np.array([0.5 * dt * dt, dt, 0.0])
+        self._frac = [float(m.offset_frac) for m in mounts]
+        self._radial = [[float(v) * float(m.radial_offset_m) for v in m.radial_dir_bone]
+                        for m in mounts]
         self.reset()
 
     def reset(self) -> None:
         """Forget both tracks."""
-        #: per wrist: state (3 rows p, v, b; 3 axes) or None without a track
-        self._x: list[np.ndarray | None] = [None, None]
-        self._P: list[np.ndarray | None] = [None, None]
-        self._a_prev: list[np.ndarray | None] = [None, None]
+        #: per wrist: [p, v, b] (three 3-lists) or None without a track
+        self._x: list[list[list[float]] | None] = [None, None]
+        #: per wrist: the shared covariance (P00, P01, P02, P11, P12, P22)
+        self._P: list[list[float] | None] = [None, None]
+        self._a_prev: list[list[float] | None] = [None, None]
         self._gap = [0, 0]
         self._seen = [0, 0]
+        #: per wrist: an open-loop copy of the track ([p, v, b]) and its age in frames
+        self._shadow: list[list[list[float]] | None] = [None, None]
+        self._shadow_age = [0, 0]
+        #: per wrist: the running mean of the squared drift (m^2 per frame^2 and axis)
+        self.drift2 = [self.config.drift_prior_m ** 2] * 2
+        #: per wrist: the running mean of the squared one-frame innovation (m^2 per axis)
+        self.innov2 = [self.config.meas_std_m ** 2] * 2
         #: the share of the filter's elbow in each upper arm of the last frame (0: none)
-        self.weight = np.zeros(2)
+        self.weight = [0.0, 0.0]
 
-    def _lever(self, i: int, R_forearm: np.ndarray, l_forearm: float) -> np.ndarray:
-        """Wrist -> sensor, world frame."""
-        d_f = R_forearm @ _BONE_AXIS
-        return -(1.0 - self._frac[i]) * l_forearm * d_f + R_forearm @ self._radial[i]
+    def _propagate(self, x: list[list[float]], a0: list[float], a1: list[float]) -> None:
+        """The state mean one frame on (in place)."""
+        dt = self.dt
+        h = 0.5 * dt * dt
+        p, v, b = x
+        for k in range(3):
+            p[k] += v[k] * dt + b[k] * h + (a0[k] / 3.0 + a1[k] / 6.0) * dt * dt
+            v[k] += b[k] * dt + 0.5 * (a0[k] + a1[k]) * dt
+
+    def _drift_sample(self, i: int, p: list[float], z: list[float], age: int) -> None:
+        """An open-loop position ``p`` ``age`` frames old met the measurement ``z``."""
+        e2 = ((z[0] - p[0]) ** 2 + (z[1] - p[1]) ** 2 + (z[2] - p[2]) ** 2) / 3.0
+        r = self.config.drift_rate
+        self.drift2[i] = (1.0 - r) * self.drift2[i] + r * e2 / (age * age)
+
+    def _predict(self, i: int, a1: list[float]) -> None:
+        cfg, dt = self.config, self.dt
+        x, (p00, p01, p02, p11, p12, p22) = self._x[i], self._P[i]
+        a0 = self._a_prev[i] if self._a_prev[i] is not None else a1
+        self._propagate(x, a0, a1)
+        if self._shadow[i] is not None:
+            self._propagate(self._shadow[i], a0, a1)
+            self._shadow_age[i] += 1
+        h = 0.5 * dt * dt
+        # P <- F P F^T + s_a^2 G G^T (+ bias walk), F = [[1, dt, h], [0, 1, dt], [0, 0, 1]]
+        n00 = p00 + 2 * dt * p01 + 2 * h * p02 + dt * dt * p11 + 2 * dt * h * p12 + h * h * p22
+        n01 = p01 + h * p12 + dt * p11 + dt * dt * p12 + dt * h * p22 + dt * p02
+        n02 = p02 + dt * p12 + h * p22
+        n11 = p11 + 2 * dt * p12 + dt * dt * p22
+        n12 = p12 + dt * p22
+        s_a = max(cfg.acc_std_min, cfg.acc_std_frac * math.sqrt(sum(c * c for c in a1)))
+        q = s_a * s_a
+        self._P[i] = [n00 + q * h * h, n01 + q * h * dt, n02, n11 + q * dt * dt, n12,
+                      p22 + cfg.bias_walk ** 2 * dt]
+
+    def _update(self, i: int, z: list[float]) -> None:
+        r = self.config.meas_std_m ** 2
+        p00, p01, p02, p11, p12, p22 = self._P[i]
+        S = p00 + r
+        k0, k1, k2 = p00 / S, p01 / S, p02 / S
+        p, v, b = self._x[i]
+        for k in range(3):
+            e = z[k] - p[k]
+            p[k] += k0 * e
+            v[k] += k1 * e
+            b[k] += k2 * e
+        self._P[i] = [p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02, p11 - k1 * p01,
+                      p12 - k1 * p02, p22 - k2 * p02]
 
     def step(self, a_world: np.ndarray, R_forearm: np.ndarray, wrist: np.ndarray,
              wrist_seen: np.ndarray, elbow_seen: np.ndarray, shoulder: np.ndarray,
@@ -156,61 +218,81 @@ class WristTracker:
         a_world (2, 3) the sensors' world acceleration (m/s^2, gravity removed); R_forearm
         (2, 3, 3) the forearms' IMU rotations; wrist (2, 3) the multi-view wrists (used where
         ``wrist_seen``); elbow_seen (2,); shoulder (2, 3); l_forearm, l_upper_arm (2,) bone
-        lengths; R_upper_arm (2, 3, 3) the network's upper arms. Returns the upper arms, turned
-        where a gap is bridged (``self.weight``)."""
+        lengths; R_upper_arm (2, 3, 3) the network's upper arms. Returns the upper arms (a new
+        array), turned where a gap is bridged (``self.weight``)."""
         cfg = self.config
         out = np.array(R_upper_arm, dtype=float)
-        self.weight = np.zeros(2)
+        self.weight = [0.0, 0.0]
+        acc = np.asarray(a_world, float).tolist()
+        Rf = np.asarray(R_forearm, float).tolist()
+        wr = np.asarray(wrist, float).tolist()
+        sh = np.asarray(shoulder, float).tolist()
         for i in range(2):
-            a1 = np.asarray(a_world[i], float)
-            if not np.isfinite(a1).all():
-                self._x[i] = None  # no acceleration: no track
-                self._a_prev[i] = None
+            a1 = acc[i]
+            if not all(math.isfinite(c) for c in a1):
+                self._x[i] = self._P[i] = self._a_prev[i] = self._shadow[i] = None  # no track
                 continue
-            lever = self._lever(i, R_forearm[i], float(l_forearm[i]))
-            x, P = self._x[i], self._P[i]
-            if x is not None:
-                a0 = self._a_prev[i] if self._a_prev[i] is not None else a1
-                dt = self.dt
-                x = self._F @ x
-                x[0] += (a0 / 3.0 + a1 / 6.0) * dt * dt
-                x[1] += 0.5 * (a0 + a1) * dt
-                s_a = max(cfg.acc_std_min, cfg.acc_std_frac * float(np.linalg.norm(a1)))
-                P = self._F @ P @ self._F.T + s_a * s_a * np.outer(self._G, self._G)
-                P[2, 2] += cfg.bias_walk ** 2 * dt
+            R = Rf[i]
+            lf = float(l_forearm[i])
+            d_f = [R[0][1], R[1][1], R[2][1]]  # R @ (0, 1, 0), the bone axis
+            rad = self._radial[i]
+            lever = [-(1.0 - self._frac[i]) * lf * d_f[k]
+                     + R[k][0] * rad[0] + R[k][1] * rad[1] + R[k][2] * rad[2] for k in range(3)]
+            if self._x[i] is not None:
+                self._predict(i, a1)
             self._a_prev[i] = a1
-            if wrist_seen[i] and np.isfinite(wrist[i]).all():
-                z = np.asarray(wrist[i], float) + lever
-                if x is None:
-                    x = np.zeros((3, 3))
-                    x[0] = z
-                    P = np.diag([cfg.meas_std_m ** 2, cfg.vel_std0 ** 2, cfg.bias_std0 ** 2])
+            if wrist_seen[i] and all(math.isfinite(c) for c in wr[i]):
+                z = [wr[i][k] + lever[k] for k in range(3)]
+                if self._x[i] is None:
+                    self._x[i] = [z, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+                    self._P[i] = [cfg.meas_std_m ** 2, 0.0, 0.0, cfg.vel_std0 ** 2, 0.0,
+                                  cfg.bias_std0 ** 2]
                     self._seen[i] = 0
                 else:
-                    S = P[0, 0] + cfg.meas_std_m ** 2
-                    K = P[:, 0] / S
-                    x = x + np.outer(K, z - x[0])
-                    P = P - np.outer(K, P[0])
+                    if self._gap[i] >= cfg.drift_horizon:  # a bridged gap ends: its drift
+                        self._drift_sample(i, self._x[i][0], z, self._gap[i])
+                        self._shadow[i] = None  # (the same sample)
+                    p = self._x[i][0]
+                    e2 = ((z[0] - p[0]) ** 2 + (z[1] - p[1]) ** 2 + (z[2] - p[2]) ** 2) / 3.0
+                    if self._gap[i] == 0:
+                        r = cfg.drift_rate
+                        self.innov2[i] = (1.0 - r) * self.innov2[i] + r * e2
+                    self._update(i, z)
+                shadow = self._shadow[i]
+                if shadow is not None and self._shadow_age[i] >= cfg.drift_horizon:
+                    self._drift_sample(i, shadow[0], z, self._shadow_age[i])
+                    shadow = None
+                if shadow is None and self._seen[i] >= cfg.min_seen:
+                    self._shadow[i] = [list(r) for r in self._x[i]]
+                    self._shadow_age[i] = 0
                 self._gap[i] = 0
                 self._seen[i] += 1
-            elif x is not None:
-                self._gap[i] += 1
-                if self._gap[i] > cfg.max_gap:
-                    x, P = None, None
-                elif (not elbow_seen[i] and self._seen[i] >= cfg.min_seen
-                      and np.isfinite(shoulder[i]).all()):
-                    s2 = float(P[0, 0])
-                    w = cfg.net_std_m ** 2 / (cfg.net_std_m ** 2 + s2)
-                    d_f = R_forearm[i] @ _BONE_AXIS
-                    elbow = x[0] - lever - float(l_forearm[i]) * d_f
-                    d_to = elbow - shoulder[i]
-                    n = float(np.linalg.norm(d_to))
-                    if n > 1e-6 and float(l_upper_arm[i]) > 0:
-                        d0 = out[i] @ _BONE_AXIS
-                        dn = (1.0 - w) * d0 + w * d_to / n
-                        nn = float(np.linalg.norm(dn))
-                        if nn > 1e-6:
-                            out[i] = _turn_toward(out[i], d0, dn / nn)
-                            self.weight[i] = w
-            self._x[i], self._P[i] = x, P
+                continue
+            if self._x[i] is None:
+                continue
+            self._gap[i] += 1
+            if self._shadow[i] is not None and self._shadow_age[i] > cfg.max_gap:
+                self._shadow[i] = None
+            if self._gap[i] > cfg.max_gap:
+                self._x[i] = self._P[i] = self._shadow[i] = None
+                continue
+            if (elbow_seen[i] or self._seen[i] < cfg.min_seen or float(l_upper_arm[i]) <= 0
+                    or not all(math.isfinite(c) for c in sh[i])):
+                continue
+            s2 = max(self._P[i][0], self.innov2[i] + self.drift2[i] * self._gap[i] ** 2)
+            w = cfg.net_std_m ** 2 / (cfg.net_std_m ** 2 + s2)
+            p = self._x[i][0]
+            # the elbow l_f behind the wrist (p - lever) along the forearm, from the shoulder
+            d_to = [p[k] - lever[k] - lf * d_f[k] - sh[i][k] for k in range(3)]
+            n = math.sqrt(d_to[0] ** 2 + d_to[1] ** 2 + d_to[2] ** 2)
+            if n < 1e-6:
+                continue
+            U = out[i].tolist()
+            d0 = [U[0][1], U[1][1], U[2][1]]
+            dn = [(1.0 - w) * d0[k] + w * d_to[k] / n for k in range(3)]
+            nn = math.sqrt(dn[0] ** 2 + dn[1] ** 2 + dn[2] ** 2)
+            if nn < 1e-6:
+                continue
+            out[i] = _turn_toward(U, d0, [c / nn for c in dn])
+            self.weight[i] = w
         return out
