@@ -11,7 +11,10 @@ Per frame (``Reconstructor.step``, online: one frame in, one pose out, no future
    calibrates the upper-arm and thigh sensors the same way.
 4. **Orientation network** (4.5, eq. 11-13): the upper bones from the lower bones' inertial
    signals and the visual upper-bone directions (``fusion.OrientationNetwork``); not used by
-   ``ours8`` (paper 5) nor ``hg3d``.
+   ``ours8`` (paper 5) nor ``hg3d``. Then (egovip addition, ``ours``;
+   ``fusion.wrist_track``) an arm the detector lost for at most ``max_gap`` frames has its
+   upper arm turned toward the elbow that the wrist IMU's acceleration, integrated from the
+   wrist last seen, puts there.
 5. **Body fit** (4.6, eq. 4 and 14): orientation correction, forward kinematics of unseen
    joints, shape (``fusion.BodyFit``) -> :class:`~egovip.fusion.BodyState`.
 6. **Quiet standing** (egovip addition, ``ours``; :class:`BalanceConfig`): while both ankle
