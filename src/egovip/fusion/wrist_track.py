@@ -36,9 +36,18 @@ In a gap (the wrist not seen, its elbow not seen, at most ``max_gap`` frames, af
 ``min_seen`` seen frames) the wrist estimate is ``p - lever``, the elbow ``l_f`` behind it
 along the forearm's IMU direction, and the network's upper arm is turned toward that elbow
 (the smallest rotation) by the share ``w = s_net^2 / (s_net^2 + s^2)``, ``s`` the filter's
-position std and ``s_net`` = ``net_std_m``: the longer the gap and the faster the arm, the
-less it counts. A gap longer than ``max_gap`` ends the track; it restarts at the next seen
-wrist.
+position std (at least what it measured of its own drift, below) and ``s_net`` =
+``net_std_m``: the longer the gap and the faster the arm, the less it counts.
+
+**Its own drift.** An open-loop copy of the track (a "shadow") runs for ``drift_horizon``
+frames from a seen frame and is then compared with the wrist seen; so is the track itself at
+the end of a gap that long. The running mean of the squared error per frame of age squared
+is the drift ``c^2`` (m^2 per frame^2 and axis), the running mean of the squared one-frame
+innovation ``e0^2``; in a gap of ``n`` frames ``s^2 = max(P_00, e0^2 + c^2 n^2)``. A
+calibration that has not converged yet (its ``R^W`` a few degrees off turns the true
+acceleration, an error no bias state absorbs) shows up as drift and lowers the weight.
+
+A gap longer than ``max_gap`` ends the track; it restarts at the next seen wrist.
 """
 
 from __future__ import annotations
@@ -72,7 +81,9 @@ class WristTrackConfig:
     vel_std0: float = 1.0
     """Prior std of the velocity (m/s) when a track starts."""
     net_std_m: float = 0.035
-    """The weight of the network's own elbow: ``w = s_net^2 / (s_net^2 + s^2)``."""
+    """The network's own elbow error (m per axis) in ``w = s_net^2 / (s_net^2 + s^2)``: its
+    per-axis RMS over the frames the tracker acts on (elbow and wrist unseen, a live track)
+    on the validation captures, 3.57 cm (``benchmarks/wrist_track_stats.py``)."""
     max_gap: int = 20
     """Frames a gap may last before the track ends."""
     min_seen: int = 5
