@@ -21,8 +21,9 @@ acceleration bias) of the IMU in the world frame:
       b += random walk (``bias_walk``)
 
   with white acceleration noise of std ``max(acc_std_min, acc_std_frac |a1|)``: the error of
-  the world acceleration grows with the acceleration itself (the sensor's orientation error
-  and the 0.3 s smoothing of a real accelerometer's band both scale with it). The bias state
+  the world acceleration grows with the acceleration itself (an error in the sensor's
+  orientation turns it, and the simulator's 0.3 s smoothing of the acceleration, docs/imu.md,
+  or a real sensor's band limit, loses more of a fast one). The bias state
   takes up the gravity that an orientation error of a few degrees leaks (9.81 sin 5 deg =
   0.86 m/s^2), which the frames with a seen wrist make observable.
 * **update** (frames where the multi-view step has the wrist): the sensor position is the
