@@ -758,6 +758,17 @@ def test_wrist_imus_bridge_the_arms_a_detector_loses_in_a_punch(tmp_path):
             joints_on = res.joints[:first]
         else:
             np.testing.assert_array_equal(res.joints[:first], joints_on)
+        weight = res.arm_imu_weight  # (T, 2), saved with the result
+        if on:
+            # never where the wrist was detected; in most of the frames it was dropped
+            wrists = [sk.J["l_wrist"], sk.J["r_wrist"]]
+            assert np.all(weight[res.joint_observed[:, wrists]] == 0)
+            lost_arm = hide[:, wrists]
+            assert (weight[lost_arm] > 0).mean() > 0.5 and np.all((weight >= 0) & (weight < 1))
+            back = load_result(save_result(res, tmp_path / "r.npz"))
+            np.testing.assert_array_equal(back.arm_imu_weight, weight)
+        else:
+            assert np.all(weight == 0)
     lost_on, lost_off = errors[True][hide].mean(), errors[False][hide].mean()
     assert lost_on < 0.92 * lost_off, (lost_on, lost_off)  # measured 17.9 against 20.7 cm
     assert errors[True].mean() < errors[False].mean()

@@ -336,6 +336,8 @@ class StepReport:
     timings_ms: dict[str, float]
     latency_ms: float
     t: float = 0.0
+    arm_imu_weight: tuple[float, float] = (0.0, 0.0)
+    """The share of the wrist tracker's elbow in each upper arm (l, r; ``WristTrackConfig``)."""
 
 
 @dataclass
@@ -361,6 +363,7 @@ class Result:
     det_px: np.ndarray | None = None
     det_visible: np.ndarray | None = None
     det_conf: np.ndarray | None = None
+    arm_imu_weight: np.ndarray | None = None
     stage_ms: dict[str, np.ndarray] = field(default_factory=dict)
     config: dict = field(default_factory=dict)
 
@@ -376,7 +379,8 @@ _RESULT_ARRAYS = {
     "shape": (6,), "bone_lengths": (len(sk.BONES),), "valid": ("T",), "latency_ms": ("T",),
 }
 _OPTIONAL_ARRAYS = {"pose": ("T", 31, 4, 4), "det_px": ("T", 2, sk.K, 2),
-                    "det_visible": ("T", 2, sk.K), "det_conf": ("T", 2, sk.K)}
+                    "det_visible": ("T", 2, sk.K), "det_conf": ("T", 2, sk.K),
+                    "arm_imu_weight": ("T", 2)}
 
 
 def save_result(result: Result, path: str | Path) -> Path:
@@ -828,6 +832,7 @@ class Reconstructor:
 
         bone_rot = np.full((8, 3, 3), np.nan)
         bone_given = np.zeros(8, bool)
+        arm_w = (0.0, 0.0)
         imu_res = None
         upper = None
         conf = np.where(visible, det.conf, 0.0).max(0)
@@ -877,6 +882,7 @@ class Reconstructor:
                         a_world[:2], imu_res.R_world_bone[:2], J[_WRISTS], mv.valid[_WRISTS],
                         mv.valid[_ELBOWS], J[_SHOULDERS], bl[_FOREARM_BONES],
                         bl[_UPPER_ARM_BONES], upper[:2])
+                    arm_w = (float(self.wrists.weight[0]), float(self.wrists.weight[1]))
                 bone_given[UPPER_LIMB_IDX] = True
                 timings["orient_net"] = (time.perf_counter() - t3) * 1e3
         t4 = time.perf_counter()
@@ -913,7 +919,8 @@ class Reconstructor:
         if frame.detection is not None:  # detections made elsewhere: count their own time
             latency += float(getattr(frame.detection, "latency_ms", 0.0))
             timings["detector"] = float(getattr(frame.detection, "latency_ms", 0.0))
-        self.report = StepReport(det, mv, imu_res, upper, timings, latency, float(frame.t))
+        self.report = StepReport(det, mv, imu_res, upper, timings, latency, float(frame.t),
+                                 arm_w)
         return state
 
     def _update_wearer(self, frame: Frame) -> float | None:
@@ -1059,6 +1066,7 @@ class Reconstructor:
             det_px=np.stack([d.px for d in dets]),
             det_visible=np.stack([np.asarray(d.visible, bool) for d in dets]),
             det_conf=np.stack([d.conf for d in dets]), stage_ms=stage_ms,
+            arm_imu_weight=np.array([r.arm_imu_weight for r in reports], dtype=float),
             config={"reconstructor": cfg.to_dict(), "capture": str(capture.path),
                     "detector": getattr(self._detector, "name", None)})
 
