@@ -199,8 +199,5 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
     """Nearest rotation to each (..., 3, 3) matrix (SVD), e.g. for a network's 9-vector output."""
     U, _, Vt = np.linalg.svd(M)
     d = np.sign(np.linalg.det(U @ Vt))
-    D = np.zeros_like(M)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    return U @ D @ Vt
+    U[..., :, 2] *= d[..., None]  # U diag(1, 1, d) without the product
+    return U @ Vt
