@@ -41,7 +41,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
   as before session 16): the quiet-standing balance prior's pull on the unseen thighs.
 * ``no-wrist-track``: without the wrist IMUs bridging the detector's arm gaps (as before
   session 17; ``WristTrackConfig``). ``wrist.FIELD=V``: that ``WristTrackConfig`` field V
-  instead (``wrist.net_std_m=0.03``).
+  instead (``wrist.net_std_m=0.03``); ``mv.FIELD=V`` the same for ``MultiViewConfig``
+  (``mv.iterations=2``).
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
 ``--detections MODEL.onnx`` detects every capture with that detector export first (cached as
@@ -242,15 +243,17 @@ def _split_fractions(parts: set[str]) -> tuple[set[str], dict[str, float]]:
     return names, fractions
 
 
-def _wrist_fields(parts: set[str]) -> dict:
-    """``wrist.max_gap=10`` -> ``{"max_gap": 10}`` (``WristTrackConfig`` fields)."""
-    names = {f.name: f.type for f in dataclasses.fields(WristTrackConfig)}
+def _config_fields(parts: set[str], prefix: str, cls) -> dict:
+    """``wrist.max_gap=10`` -> ``{"max_gap": 10}``: numeric fields of the dataclass ``cls``
+    (``WristTrackConfig`` for ``wrist.``, ``MultiViewConfig`` for ``mv.``)."""
+    names = {f.name: f.type for f in dataclasses.fields(cls)
+             if f.type in (int, float, "int", "float")}
     out = {}
     for p in parts:
-        key, sep, value = p.removeprefix("wrist.").partition("=")
-        if not sep or key not in names or key == "enabled":
-            raise SystemExit(f"variant part {p!r}: use wrist.FIELD=V with FIELD one of "
-                             f"{', '.join(n for n in names if n != 'enabled')}")
+        key, sep, value = p.removeprefix(prefix).partition("=")
+        if not sep or key not in names:
+            raise SystemExit(f"variant part {p!r}: use {prefix}FIELD=V with FIELD one of "
+                             f"{', '.join(names)}")
         try:
             out[key] = int(value) if names[key] in (int, "int") else float(value)
         except ValueError:
@@ -262,8 +265,11 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
                 gt_joints: str = "", orient_net: str | None = None,
                 skip_clips: tuple[str, ...] = (), gt_part: str = "all") -> dict:
     all_parts = set(variant.split("+"))
-    wrist = _wrist_fields({p for p in all_parts if p.startswith("wrist.")})
-    parts, fractions = _split_fractions(all_parts - {p for p in all_parts if p.startswith("wrist.")})
+    fields = {p for p in all_parts if p.startswith(("wrist.", "mv."))}
+    wrist = _config_fields({p for p in fields if p.startswith("wrist.")}, "wrist.",
+                           WristTrackConfig)
+    mv = _config_fields({p for p in fields if p.startswith("mv.")}, "mv.", MultiViewConfig)
+    parts, fractions = _split_fractions(all_parts - fields)
     unknown = parts - KNOWN
     if unknown:
         raise SystemExit(f"unknown variant part(s) {sorted(unknown)}; known: {sorted(KNOWN)}")
@@ -276,7 +282,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
                                   **({"hip_rescale_gain": 0.0} if "no-hip-rescale" in parts
                                      else {}),
                                   **({"length_prior_weight": 1.0} if "prior-once" in parts
-                                     else {})),
+                                     else {}), **mv),
         floor=FloorConfig(floor_z=None) if "no-floor" in parts else FloorConfig(
             **({"leg_prior_weight": fractions.get("leg-prior", 0.5)} if "leg-prior" in parts
                else {})),

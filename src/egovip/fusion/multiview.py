@@ -396,9 +396,11 @@ class MultiViewConfig:
     """Cauchy scale of the reprojection residual, px (0: not robust)."""
     robust_depth_m: float = 0.10
     """Cauchy scale of the depth residual, m (0: not robust)."""
-    iterations: int = 3
+    iterations: int = 2
     """Gauss-Newton iterations per level (``schedule="levels"``) or in all
-    (``"joint"``)."""
+    (``"joint"``). 2 since session 17, for the 5 ms budget: 0.4-0.6 ms a frame less than 3,
+    at 4.17 cm both on the validation captures (`ours`; outside the field of view 6.58 ->
+    6.62, `ours8` 3.52 -> 3.53; docs/fusion.md)."""
     schedule: str = "joint"
     """``joint``: every joint at once, each Gauss-Newton iteration taking the parents'
     current iterate (a Jacobi sweep: the same fixed point as ``levels`` and a third of the
