@@ -767,6 +767,14 @@ def test_wrist_imus_bridge_the_arms_a_detector_loses_in_a_punch(tmp_path):
             assert (weight[lost_arm] > 0).mean() > 0.5 and np.all((weight >= 0) & (weight < 1))
             back = load_result(save_result(res, tmp_path / "r.npz"))
             np.testing.assert_array_equal(back.arm_imu_weight, weight)
+            # egovip eval reports where it acted and the arm joints' error there
+            arm = evaluate(gt, back)["arm_imu"]
+            assert arm["arm_frames_fraction"] == pytest.approx((weight > 0).mean())
+            err_cm = np.linalg.norm(res.joints - gt["joints"], axis=-1) * 100
+            bridged = np.concatenate([err_cm[weight[:, 0] > 0][:, [sk.J["l_elbow"], sk.J["l_wrist"]]],
+                                      err_cm[weight[:, 1] > 0][:, [sk.J["r_elbow"], sk.J["r_wrist"]]]])
+            assert arm["arm_joints_cm_bridged"]["mean"] == pytest.approx(bridged.mean())
+            assert arm["arm_joints_cm_bridged"]["count"] == bridged.size
         else:
             assert np.all(weight == 0)
     lost_on, lost_off = errors[True][hide].mean(), errors[False][hide].mean()

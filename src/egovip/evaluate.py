@@ -74,6 +74,8 @@ class FrameErrors:
         jerk_est, jerk_gt: (T - 3,) mean joint jerk magnitude per frame, m/s^3.
         latency_ms: (T,) per-frame latency of the method (NaN when unknown).
         stage_ms: per-stage (T,) times, when the result has them.
+        arm_imu_weight: (T, 2) the wrist tracker's share in the left and right upper arm
+            (``ours``; ``WristTrackConfig``), None when the result has none.
     """
 
     position_cm: np.ndarray
@@ -84,6 +86,7 @@ class FrameErrors:
     jerk_gt: np.ndarray
     latency_ms: np.ndarray
     stage_ms: dict[str, np.ndarray]
+    arm_imu_weight: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -126,7 +129,37 @@ def frame_errors(groundtruth: dict, result, fps: float | None = None) -> FrameEr
     return FrameErrors(position_cm=pos, joint_class=cls, orientation_deg=ori, bone_class=bone_cls,
                        jerk_est=_jerk(J, fps), jerk_gt=_jerk(gj, fps), latency_ms=lat,
                        stage_ms={k: np.asarray(v, float)
-                                 for k, v in (getattr(result, "stage_ms", None) or {}).items()})
+                                 for k, v in (getattr(result, "stage_ms", None) or {}).items()},
+                       arm_imu_weight=_arm_weight(result, T))
+
+
+def _arm_weight(result, T: int) -> np.ndarray | None:
+    w = getattr(result, "arm_imu_weight", None)
+    if w is None:
+        return None
+    w = np.asarray(w, float)
+    if w.shape != (T, 2):
+        raise InputError("result", f"arm_imu_weight {w.shape} does not match {T} frames")
+    return w
+
+
+#: Per arm (l, r): its elbow and wrist among the 13 joints (the wrist tracker's report).
+_ARM_JOINTS = ((sk.J["l_elbow"], sk.J["l_wrist"]), (sk.J["r_elbow"], sk.J["r_wrist"]))
+
+
+def _arm_imu_report(errors: list[FrameErrors]) -> dict | None:
+    """Where the wrist tracker moved an arm: the share of arm-frames, its mean weight there,
+    and the elbow and wrist errors (cm) in those arm-frames and in the others."""
+    if any(e.arm_imu_weight is None for e in errors):
+        return None
+    w = np.concatenate([e.arm_imu_weight for e in errors])  # (T, 2)
+    pos = np.concatenate([e.position_cm for e in errors])
+    arm = np.stack([pos[:, list(j)] for j in _ARM_JOINTS], axis=1)  # (T, 2 arms, 2 joints)
+    on = w > 0
+    return {"arm_frames_fraction": float(on.mean()),
+            "mean_weight": float(w[on].mean()) if on.any() else None,
+            "arm_joints_cm_bridged": _stats(arm[on]),
+            "arm_joints_cm_other": _stats(arm[~on])}
 
 
 def _finite_mean(x: np.ndarray) -> float | None:
@@ -196,6 +229,9 @@ def summarize(errors: list[FrameErrors] | FrameErrors, method: str = "",
         "stage_ms": stages,
         "class_fraction": {name: float(np.mean(cls == c)) for c, name in enumerate(CLASSES)},
     }
+    arm_imu = _arm_imu_report(errors)
+    if arm_imu is not None:
+        report["arm_imu"] = arm_imu
     if clips is not None:
         report["clips"] = list(clips)
     return report
@@ -276,6 +312,13 @@ def format_report(report: dict, per_joint: bool = True) -> str:
             f"{k} {v['median']:.2f}" for k, v in report["stage_ms"].items()))
     frac = report["class_fraction"]
     out.append("joint classes: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in frac.items()))
+    arm = report.get("arm_imu")
+    if arm is not None and arm["mean_weight"] is not None:
+        b, o = arm["arm_joints_cm_bridged"], arm["arm_joints_cm_other"]
+        other = f", {o['mean']:.2f} cm elsewhere" if o["mean"] is not None else ""
+        out.append(f"wrist IMUs bridged an arm in {100 * arm['arm_frames_fraction']:.1f} % of "
+                   f"arm-frames (mean share {arm['mean_weight']:.2f}): its elbow and wrist "
+                   f"{b['mean']:.2f} cm off there{other}")
     return "\n".join(out) + "\n"
 
 
