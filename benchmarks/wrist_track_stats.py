@@ -10,8 +10,15 @@ since the wrist was last seen::
 
     .venv/bin/python benchmarks/wrist_track_stats.py build/compare_val
 
-On the validation captures (2026-12-21): 3.57 cm over 345 elbow-frames, 3.0-3.3 cm in the
-first 7 frames of a gap, 4.2-4.8 after.
+On the validation captures (2026-12-21): 3.58 cm over 346 elbow-frames (3.57 over 345 with
+the multi-view step's earlier 3 iterations), 3.0-3.3 cm in the first 7 frames of a gap,
+4.2-4.8 after.
+
+Then, with the tracker on, whether its own error model holds: in every arm-frame it moved,
+its predicted position std ``s`` (``WristTracker.sigma``) against the true per-axis error of
+its sensor position (``WristTracker.sensor_pos`` against the sensor's true place on the
+forearm), by gap length. On the validation captures: predicted 5.3 / 9.9 / 15.1 / 28.3 cm
+against 6.0 / 11.1 / 22.0 / 32.7 cm true in gaps of 1-3 / 4-7 / 8-12 / 13-20 frames.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from egovip import capture as capture_io
 from egovip import skeleton as sk
 from egovip.errors import InputError
 from egovip.fusion.wrist_track import WristTrackConfig
-from egovip.pipeline import Reconstructor, ReconstructorConfig
+from egovip.pipeline import Reconstructor, ReconstructorConfig, frame_from_capture
 from egovip.vision.detector import load_detections
 
 log = logging.getLogger("wrist_track_stats")
@@ -71,6 +78,36 @@ def elbow_errors(folder: Path) -> np.ndarray:
     return np.array(rows).reshape(-1, 4)
 
 
+def sigma_check(folder: Path) -> np.ndarray:
+    """(N, 3): gap length, the tracker's predicted s and the true per-axis error (m) of its
+    sensor position, over every arm-frame it moved (``ours`` as shipped)."""
+    rows = []
+    cfg = ReconstructorConfig(method="ours", fit_shape=False, pose_params=False)
+    for clip in sorted(p for p in (folder / "captures").iterdir() if p.is_dir()):
+        cap = capture_io.load(clip)
+        det = load_detections(folder / "results" / clip.name / "det_fast.npz")
+        rec = Reconstructor(cap.rig, cfg, fps=cap.fps)
+        mounts = [cap.rig.imu(s) for s in ("l_wrist", "r_wrist")]
+        truth_j = np.asarray(cap.groundtruth["joints"])
+        truth_r = np.asarray(cap.groundtruth["bone_rot_all"])
+        gaps = [0, 0]
+        rec.reset()
+        for t in range(cap.n_frames):
+            rec.step(frame_from_capture(cap, t, det.frame(t)))
+            tr = rec.wrists
+            for i, (elbow, wrist) in enumerate(ARMS):
+                gaps[i] = 0 if rec.report.multiview.valid[wrist] else gaps[i] + 1
+                if tr.sigma[i] is None:
+                    continue
+                m = mounts[i]
+                R = truth_r[t, sk.B[("l_forearm", "r_forearm")[i]]]
+                sensor = (truth_j[t, elbow] + m.offset_frac * (truth_j[t, wrist] - truth_j[t, elbow])
+                          + R @ (np.asarray(m.radial_dir_bone, float) * m.radial_offset_m))
+                err = np.sqrt(((np.asarray(tr.sensor_pos[i]) - sensor) ** 2).mean())
+                rows.append((gaps[i], tr.sigma[i], err))
+    return np.array(rows).reshape(-1, 3)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("compare_dir", type=Path)
@@ -93,6 +130,14 @@ def main(argv: list[str] | None = None) -> int:
             label = f"{lo}-{hi}" if hi else f"{lo}+"
             print(f"| {label} | {int(m.sum())} | {np.sqrt((err[m] ** 2).mean()):.2f} |")
     print(f"| all | {len(a)} | **{np.sqrt((err ** 2).mean()):.2f}** |")
+    c = sigma_check(args.compare_dir)
+    print("\n| gap frames | arm-frames | predicted s, RMS cm | true per-axis error, RMS cm |")
+    print("|---|---|---|---|")
+    for lo, hi in ((1, 3), (4, 7), (8, 12), (13, 20)):
+        m = (c[:, 0] >= lo) & (c[:, 0] <= hi)
+        if m.any():
+            print(f"| {lo}-{hi} | {int(m.sum())} | {100 * np.sqrt((c[m, 1] ** 2).mean()):.2f} | "
+                  f"{100 * np.sqrt((c[m, 2] ** 2).mean()):.2f} |")
     return 0
 
 

@@ -84,7 +84,7 @@ class WristTrackConfig:
     net_std_m: float = 0.035
     """The network's own elbow error (m per axis) in ``w = s_net^2 / (s_net^2 + s^2)``: its
     per-axis RMS over the frames the tracker acts on (elbow and wrist unseen, a live track)
-    on the validation captures, 3.57 cm (``benchmarks/wrist_track_stats.py``)."""
+    on the validation captures, 3.58 cm (``benchmarks/wrist_track_stats.py``)."""
     max_gap: int = 20
     """Frames a gap may last before the track ends."""
     min_seen: int = 5
@@ -171,6 +171,11 @@ class WristTracker:
         self.innov2 = [self.config.meas_std_m ** 2] * 2
         #: the share of the filter's elbow in each upper arm of the last frame (0: none)
         self.weight = [0.0, 0.0]
+        #: where ``weight`` > 0: the filter's position std ``s`` (m per axis) and its sensor
+        #: position (3,) in the world that frame (for diagnostics:
+        #: benchmarks/wrist_track_stats.py), else None
+        self.sigma: list[float | None] = [None, None]
+        self.sensor_pos: list[list[float] | None] = [None, None]
 
     def _propagate(self, x: list[list[float]], a0: list[float], a1: list[float]) -> None:
         """The state mean one frame on (in place)."""
@@ -235,6 +240,8 @@ class WristTracker:
         cfg = self.config
         out = np.array(R_upper_arm, dtype=float)
         self.weight = [0.0, 0.0]
+        self.sigma = [None, None]
+        self.sensor_pos = [None, None]
         acc = np.asarray(a_world, float).tolist()
         Rf = np.asarray(R_forearm, float).tolist()
         wr = np.asarray(wrist, float).tolist()
@@ -307,4 +314,6 @@ class WristTracker:
                 continue
             out[i] = _turn_toward(U, d0, [c / nn for c in dn])
             self.weight[i] = w
+            self.sigma[i] = math.sqrt(s2)
+            self.sensor_pos[i] = list(p)
         return out
