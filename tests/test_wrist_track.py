@@ -164,3 +164,26 @@ def test_bad_settings_are_refused_in_one_line(kw):
 def test_the_tracker_needs_two_wrist_mounts():
     with pytest.raises(InputError, match="two wrist sensors"):
         WristTracker(WristTrackConfig(), [_Mount()], FPS)
+
+
+def test_the_tracker_reports_its_sensor_estimate_and_std_where_it_acts():
+    """``sigma`` and ``sensor_pos`` are set exactly where ``weight`` > 0; on the noise-free
+    punch the tracked sensor stays within the std it reports (and within 2 cm)."""
+    mounts = [_Mount(), _Mount(radial_dir_bone=(-1.0, 0.0, 0.0))]
+    tr = WristTracker(WristTrackConfig(), mounts, FPS)
+    acted = 0
+    for k in range(57):
+        t = k / FPS
+        arms = [_arm(t, s) for s in (0, 1)]
+        R_up = np.stack([a[0] for a in arms])
+        tr.step(np.stack([_acc(t, s, m) for s, m in enumerate(mounts)]),
+                np.stack([a[1] for a in arms]), np.stack([a[3] for a in arms]),
+                np.array([k < 45] * 2), np.zeros(2, bool), SHOULDER, np.full(2, L_FORE),
+                np.full(2, L_UP), R_up)
+        for s in (0, 1):
+            assert (tr.sigma[s] is None) == (tr.weight[s] == 0) == (tr.sensor_pos[s] is None)
+            if tr.sigma[s] is not None:
+                acted += 1
+                err = np.linalg.norm(np.asarray(tr.sensor_pos[s]) - _sensor(t, s, mounts[s]))
+                assert err < min(2 * tr.sigma[s], 0.02), (k, s, err, tr.sigma[s])
+    assert acted == 24  # both arms, all 12 gap frames
