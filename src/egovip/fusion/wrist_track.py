@@ -116,7 +116,9 @@ class WristTrackConfig:
 
 def _turn_toward(R: list, d_from: list, d_to: list) -> list:
     """``R`` (3 x 3 nested lists) turned by the smallest rotation taking the unit ``d_from``
-    to the unit ``d_to`` (Rodrigues)."""
+    to the unit ``d_to``: ``geometry.rotation_between(d_from, d_to) @ R`` in scalars
+    (Rodrigues; tested equal). The vectorised one costs about 120 us a call, which a frame
+    with both arms in a gap would pay twice inside the 5 ms budget."""
     ax = (d_from[1] * d_to[2] - d_from[2] * d_to[1], d_from[2] * d_to[0] - d_from[0] * d_to[2],
           d_from[0] * d_to[1] - d_from[1] * d_to[0])
     s = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
