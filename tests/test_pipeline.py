@@ -260,6 +260,26 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--no-wrist-track" in err and len(err.strip().splitlines()) == 1
     assert not bad.exists()
+    # --no-arm-fusion: saved with the result, moves the seen arms back; for ours only
+    assert load_result(out).config["reconstructor"]["arm_fusion"]["enabled"] is True
+    fused = tmp_path / "fused.npz"
+    assert main(["reconstruct", str(cap8.path), "--out", str(fused), "--method", "ours",
+                 "--detections", str(det), "--no-shape"]) == 0
+    assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
+                 "--detections", str(det), "--no-shape", "--no-arm-fusion"]) == 0
+    a, b = load_result(fused), load_result(off)
+    assert b.config["reconstructor"]["arm_fusion"]["enabled"] is False
+    wrists = [sk.J["l_wrist"], sk.J["r_wrist"]]
+    seen = a.joint_observed[:, wrists]
+    assert seen.any()
+    moved = np.linalg.norm(a.joints[:, wrists] - b.joints[:, wrists], axis=-1) > 1e-6
+    assert moved[seen].mean() > 0.9  # the fusion moves the seen wrists
+    capsys.readouterr()
+    assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
+                 "--method", "ours8", "--no-arm-fusion"]) == 2
+    err = capsys.readouterr().err
+    assert "--no-arm-fusion" in err and len(err.strip().splitlines()) == 1
+    assert not bad.exists()
 
 
 def test_the_shipped_orientation_network_exists():
@@ -780,3 +800,43 @@ def test_wrist_imus_bridge_the_arms_a_detector_loses_in_a_punch(tmp_path):
     lost_on, lost_off = errors[True][hide].mean(), errors[False][hide].mean()
     assert lost_on < 0.92 * lost_off, (lost_on, lost_off)  # measured 17.9 against 20.7 cm
     assert errors[True].mean() < errors[False].mean()
+
+
+def test_seen_wrists_fused_with_the_forearm_imu_bring_the_arms_closer(tmp_path):
+    """The built-in wave, detections from the ground truth with 2 px / 2 cm of noise: with the
+    least-squares arm fusion (ArmFusionConfig) the elbows the detector does not have but
+    whose wrist it has, placed by the orientation network's upper arm, come closer (measured
+    5.78 -> 4.62 cm), and the arms and the whole body with them; so do the seen arm joints.
+    The first frames, before the calibration has any visual pair, are where a fusion with
+    fixed stds went wrong (the IMU forearm 20-30 degrees off): the calibration-dependent std
+    and the chi-square gate keep them out."""
+    from egovip import capture
+    from egovip.fusion.arm_fusion import ArmFusionConfig
+    from egovip.motion import load_any
+    from egovip.sim.synth import SynthConfig, synthesize
+
+    out = tmp_path / "wave"
+    synthesize(load_any("wave"), out, SynthConfig(seconds=2.5, seed=4, imus=4, lod="low",
+                                                  image_format="jpg"))
+    cap = capture.load(out)
+    gt = np.asarray(cap.groundtruth["joints"])
+    det = detect_capture(cap, GroundTruthDetector(GroundTruthNoise(px_sigma=2.0, depth_sigma_m=0.02,
+                                                                   seed=1)), progress=False)
+    arms = [sk.J[n] for n in ("l_elbow", "r_elbow", "l_wrist", "r_wrist")]
+    err, seen = {}, None
+    for on in (True, False):
+        res = Reconstructor(cap.rig, _config("ours", arm_fusion=ArmFusionConfig(enabled=on)),
+                            fps=cap.fps).run(cap, detections=det, progress=False)
+        err[on] = np.linalg.norm(res.joints - gt, axis=-1)
+        if seen is None:
+            seen = res.joint_observed
+        np.testing.assert_array_equal(res.joint_observed, seen)  # the same joints seen
+    lone = np.zeros_like(seen)  # elbows unseen whose wrist is seen
+    for e, w in ((sk.J["l_elbow"], sk.J["l_wrist"]), (sk.J["r_elbow"], sk.J["r_wrist"])):
+        lone[:, e] = seen[:, w] & ~seen[:, e]
+    assert lone.sum() >= 20
+    assert err[True][lone].mean() < 0.85 * err[False][lone].mean()
+    assert err[True][:, arms].mean() < 0.9 * err[False][:, arms].mean()
+    assert err[True].mean() < err[False].mean()
+    seen_arms = seen[:, arms]  # measured: 1.95 against 2.16 cm
+    assert err[True][:, arms][seen_arms].mean() < 0.95 * err[False][:, arms][seen_arms].mean()

@@ -190,14 +190,14 @@ def test_the_tracker_reports_its_sensor_estimate_and_std_where_it_acts():
 
 
 def test_the_scalar_turn_equals_geometry_rotation_between():
-    """``_turn_toward`` is ``geometry.rotation_between(d0, d1) @ R`` written in scalars."""
-    from egovip.fusion.wrist_track import _turn_toward
+    """``turn_toward`` is ``geometry.rotation_between(d0, d1) @ R`` written in scalars."""
+    from egovip.fusion.wrist_track import turn_toward
     from egovip.geometry import rotation_between
 
     rng = np.random.default_rng(3)
     for _ in range(50):
         R = rotvec_to_matrix(rng.normal(size=3))
         d0, d1 = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
-        got = np.array(_turn_toward(R.tolist(), d0.tolist(), d1.tolist()))
+        got = np.array(turn_toward(R.tolist(), d0.tolist(), d1.tolist()))
         np.testing.assert_allclose(got, rotation_between(d0, d1) @ R, atol=1e-12)
         np.testing.assert_allclose(got @ R.T @ d0, d1, atol=1e-12)  # the turn takes d0 to d1

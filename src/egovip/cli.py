@@ -328,6 +328,13 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                     raise InputError("--no-wrist-track", f"only for --method ours (method "
                                      f"{args.method!r} does not track the wrists)")
                 extra["wrist_track"] = WristTrackConfig(enabled=False)
+            if args.no_arm_fusion:
+                from egovip.fusion.arm_fusion import ArmFusionConfig
+
+                if args.method != "ours":
+                    raise InputError("--no-arm-fusion", f"only for --method ours (method "
+                                     f"{args.method!r} does not fuse the seen arms)")
+                extra["arm_fusion"] = ArmFusionConfig(enabled=False)
             cfg = ReconstructorConfig(method=args.method, detector=args.detector, **extra,
                                       orient_net=args.orient_net, detector_threads=args.threads,
                                       orient_mirror=args.orient_mirror,
@@ -759,6 +766,10 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--no-wrist-track", action="store_true",
                     help="ours: the orientation network's upper arms alone, without the wrist "
                          "IMUs bridging the detector's gaps (the paper; docs/pipeline.md)")
+    rc.add_argument("--no-arm-fusion", action="store_true",
+                    help="ours: the seen wrists and elbows as the detector gives them, without "
+                         "the least-squares fusion with the forearm IMU (the paper; "
+                         "docs/pipeline.md)")
     rc.add_argument("--ignore-detections", default=None, metavar="JOINTS",
                     help="joints whose detections ours/ours8 do not use, comma separated, or "
                          "'none' for all of them (default: l_ankle,r_ankle; docs/pipeline.md)")

@@ -51,6 +51,7 @@ import numpy as np
 
 from egovip import skeleton as sk
 from egovip.errors import InputError, load_npz
+from egovip.fusion.arm_fusion import ArmFusionConfig, fuse_seen_arm
 from egovip.fusion.body_fit import BodyFit, BodyFitConfig, BodyState
 from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
 from egovip.fusion.multiview import DetectionFrame, MultiViewConfig, MultiViewFusion
@@ -244,6 +245,9 @@ class ReconstructorConfig:
     wrist_track: WristTrackConfig = field(default_factory=WristTrackConfig)
     """``ours``: the wrist IMUs bridge the detector's gaps in the arms (egovip addition,
     ``egovip.fusion.wrist_track``, docs/pipeline.md)."""
+    arm_fusion: ArmFusionConfig = field(default_factory=ArmFusionConfig)
+    """``ours``: a seen wrist (and its elbow) fused with the forearm IMU by least squares
+    (egovip addition, ``egovip.fusion.arm_fusion``, docs/pipeline.md)."""
     infer_hidden_middle: bool = False
     """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
     ``tip - l_lower d(R_lower)`` from the lower bone's IMU rotation, so the upper bone has a
@@ -465,6 +469,9 @@ _ELBOWS = np.array([sk.J["l_elbow"], sk.J["r_elbow"]])
 _SHOULDERS = np.array([sk.J["l_shoulder"], sk.J["r_shoulder"]])
 _FOREARM_BONES = np.array([sk.B["l_forearm"], sk.B["r_forearm"]])
 _UPPER_ARM_BONES = np.array([sk.B["l_upper_arm"], sk.B["r_upper_arm"]])
+#: the upper arms and forearms in ``skeleton.LIMB_BONES`` (the order of ``bone_rot``)
+_UPPER_ARM_LIMB = [sk.LIMB_BONES.index("l_upper_arm"), sk.LIMB_BONES.index("r_upper_arm")]
+_FOREARM_LIMB = [sk.LIMB_BONES.index("l_forearm"), sk.LIMB_BONES.index("r_forearm")]
 #: the ankle sensors among LOWER_SITES
 _ANKLE_SITES = [LOWER_SITES.index("l_ankle"), LOWER_SITES.index("r_ankle")]
 #: The joints that hang from the hips (moved with them by the floor's hip shift).
@@ -887,6 +894,10 @@ class Reconstructor:
                 timings["orient_net"] = (time.perf_counter() - t3) * 1e3
         t4 = time.perf_counter()
         lengths = mv.bone_lengths
+        arm_moved: list[tuple[int, np.ndarray]] = []
+        if self.method == "ours" and upper is not None and self.config.arm_fusion.enabled:
+            J, arm_moved = self._fuse_seen_arms(J, fit_valid, bone_rot, lengths,
+                                                imu_res.n_samples[:2])
         shift = 0.0
         if bone_given.any():
             lengths = self.legs.step(J, mv.valid, bone_rot, bone_given, lengths,
@@ -915,6 +926,11 @@ class Reconstructor:
             self._prev_fusion = fused.copy()
             moved = [*_HIPS, *(j for j in _BELOW_HIPS if not state.observed[j])]
             self._prev_fusion[moved, 2] -= shift
+        if arm_moved:  # ArmFusionConfig: the seen arm joints go back as the detector had them
+            if self._prev_fusion is fused:
+                self._prev_fusion = fused.copy()
+            for j, p in arm_moved:
+                self._prev_fusion[j] = p
         latency = (time.perf_counter() - t0) * 1e3
         if frame.detection is not None:  # detections made elsewhere: count their own time
             latency += float(getattr(frame.detection, "latency_ms", 0.0))
@@ -922,6 +938,37 @@ class Reconstructor:
         self.report = StepReport(det, mv, imu_res, upper, timings, latency, float(frame.t),
                                  arm_w)
         return state
+
+    def _fuse_seen_arms(self, J: np.ndarray, fit_valid: np.ndarray, bone_rot: np.ndarray,
+                        lengths: np.ndarray, calib_samples: np.ndarray
+                        ) -> tuple[np.ndarray, list[tuple[int, np.ndarray]]]:
+        """``ArmFusionConfig``: each arm whose wrist the multi-view step has, its elbow and
+        wrist (or, with the elbow unseen, its upper arm in ``bone_rot``, in place) fused with
+        the forearm IMU, whose std follows its calibration's ``calib_samples`` (l, r).
+        Returns the new joints and the seen joints moved, with their multi-view positions
+        (so that the next multi-view step starts from those)."""
+        moved: list[tuple[int, np.ndarray]] = []
+        out = J
+        cfg = self.config.arm_fusion
+        for i in range(2):
+            s, e, w = _SHOULDERS[i], _ELBOWS[i], _WRISTS[i]
+            if not fit_valid[w] or not np.isfinite(J[s]).all():
+                continue
+            ua, fa = _UPPER_ARM_LIMB[i], _FOREARM_LIMB[i]
+            e_new, w_new, U = fuse_seen_arm(
+                cfg, J[s], J[e], J[w], bool(fit_valid[e]), bone_rot[ua],
+                bone_rot[fa][:, 1], float(lengths[_UPPER_ARM_BONES[i]]),
+                float(lengths[_FOREARM_BONES[i]]), int(calib_samples[i]))
+            if out is J:
+                out = J.copy()
+            moved.append((w, J[w].copy()))
+            out[w] = w_new
+            if fit_valid[e]:
+                moved.append((e, J[e].copy()))
+                out[e] = e_new
+            else:
+                bone_rot[ua] = U
+        return out, moved
 
     def _update_wearer(self, frame: Frame) -> float | None:
         """This frame's stature cue: the running quantile of the headset height over the

@@ -114,7 +114,7 @@ class WristTrackConfig:
                 raise InputError(f"WristTrackConfig.{name}", f"must be an integer >= 1, got {v!r}")
 
 
-def _turn_toward(R: list, d_from: list, d_to: list) -> list:
+def turn_toward(R: list, d_from: list, d_to: list) -> list:
     """``R`` (3 x 3 nested lists) turned by the smallest rotation taking the unit ``d_from``
     to the unit ``d_to``: ``geometry.rotation_between(d_from, d_to) @ R`` in scalars
     (Rodrigues; tested equal). The vectorised one costs about 120 us a call, which a frame
@@ -314,7 +314,7 @@ class WristTracker:
             nn = math.sqrt(dn[0] ** 2 + dn[1] ** 2 + dn[2] ** 2)
             if nn < 1e-6:
                 continue
-            out[i] = _turn_toward(U, d0, [c / nn for c in dn])
+            out[i] = turn_toward(U, d0, [c / nn for c in dn])
             self.weight[i] = w
             self.sigma[i] = math.sqrt(s2)
             self.sensor_pos[i] = list(p)
