@@ -42,8 +42,9 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``no-wrist-track``: without the wrist IMUs bridging the detector's arm gaps (as before
   session 17; ``WristTrackConfig``). ``wrist.FIELD=V``: that ``WristTrackConfig`` field V
   instead (``wrist.net_std_m=0.03``); ``mv.FIELD=V`` the same for ``MultiViewConfig``,
-  ``arm.FIELD=V`` for ``ArmFusionConfig``. ``no-arm-fusion``: the seen wrists and elbows as
-  the multi-view step gives them, without the forearm IMU (as before session 18)
+  ``arm.FIELD=V`` for ``ArmFusionConfig``, ``calib.FIELD=V`` for ``ImuCalibConfig``.
+  ``no-arm-fusion``: the seen wrists and elbows as the multi-view step gives them, without
+  the forearm IMU (as before session 18)
   (``mv.iterations=2``).
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
@@ -82,7 +83,7 @@ from egovip import capture as capture_io
 from egovip import skeleton as sk
 from egovip.evaluate import frame_errors, summarize
 from egovip.fusion.arm_fusion import ArmFusionConfig
-from egovip.fusion.imu_calib import ImuCalibration
+from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
 from egovip.fusion.wrist_track import WristTrackConfig
@@ -250,7 +251,7 @@ def _split_fractions(parts: set[str]) -> tuple[set[str], dict[str, float]]:
 def _config_fields(parts: set[str], prefix: str, cls) -> dict:
     """``wrist.max_gap=10`` -> ``{"max_gap": 10}``: numeric fields of the dataclass ``cls``
     (``WristTrackConfig`` for ``wrist.``, ``MultiViewConfig`` for ``mv.``,
-    ``ArmFusionConfig`` for ``arm.``)."""
+    ``ArmFusionConfig`` for ``arm.``, ``ImuCalibConfig`` for ``calib.``)."""
     names = {f.name: f.type for f in dataclasses.fields(cls)
              if f.type in (int, float, "int", "float")}
     out = {}
@@ -270,11 +271,12 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
                 gt_joints: str = "", orient_net: str | None = None,
                 skip_clips: tuple[str, ...] = (), gt_part: str = "all") -> dict:
     all_parts = set(variant.split("+"))
-    fields = {p for p in all_parts if p.startswith(("wrist.", "mv.", "arm."))}
+    fields = {p for p in all_parts if p.startswith(("wrist.", "mv.", "arm.", "calib."))}
     wrist = _config_fields({p for p in fields if p.startswith("wrist.")}, "wrist.",
                            WristTrackConfig)
     mv = _config_fields({p for p in fields if p.startswith("mv.")}, "mv.", MultiViewConfig)
     arm = _config_fields({p for p in fields if p.startswith("arm.")}, "arm.", ArmFusionConfig)
+    calib = _config_fields({p for p in fields if p.startswith("calib.")}, "calib.", ImuCalibConfig)
     parts, fractions = _split_fractions(all_parts - fields)
     unknown = parts - KNOWN
     if unknown:
@@ -295,7 +297,8 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         stature=StatureConfig(enabled="no-stature" not in parts),
         balance=BalanceConfig(weight=fractions.get("balance", BalanceConfig.weight)),
         wrist_track=WristTrackConfig(enabled="no-wrist-track" not in parts, **wrist),
-        arm_fusion=ArmFusionConfig(enabled="no-arm-fusion" not in parts, **arm))
+        arm_fusion=ArmFusionConfig(enabled="no-arm-fusion" not in parts, **arm),
+        imu_calib=ImuCalibConfig(**calib))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):
         if clip.name in skip_clips:

@@ -732,3 +732,104 @@ def test_saved_calibration_continues_exactly(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"junk")
     with pytest.raises(InputError, match="junk"):
         ImuCalibration(rig.imus).load(tmp_path / "junk.npz")
+
+
+def _tilted_still_leg(T: int, tilt_deg: float, acc_world=(0.0, 0.0, 0.0)):
+    """One lower-leg sensor hanging still (or accelerating by ``acc_world``) whose IMU offset
+    is ``tilt_deg`` about x: (R_I, acc) for T frames and the true R^W."""
+    R_W = geo.rotvec_to_matrix(np.array([np.radians(tilt_deg), 0.0, 0.0]))
+    R_world_sensor = np.eye(3)
+    R_I = np.tile(R_W.T @ R_world_sensor, (T, 1, 1))
+    f_world = np.asarray(acc_world, float) + [0.0, 0.0, 9.81]
+    acc = np.tile(R_world_sensor.T @ f_world, (T, 1))
+    return R_I, acc, R_W
+
+
+def test_a_still_lower_leg_has_its_tilt_from_the_first_frames():
+    """ImuCalibConfig.still_weight: a lower-leg sensor standing still with a 20-degree tilt
+    offset; its R^W tilt is right (the gravity pair active) from the second frame with the
+    stillness weight, and only after ``gravity_min_samples`` without; the wrists never get
+    the weight; without a frame rate no sample is still."""
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
+    from egovip.rig.headset import default_rig
+
+    rig = default_rig(imus=4)
+    leg = [m.bone for m in rig.imus].index("l_lower_leg")
+    wrist = [m.bone for m in rig.imus].index("l_forearm")
+    R_I1, acc1, R_W = _tilted_still_leg(20, 20.0)
+    R_I = np.tile(np.eye(3), (20, 4, 1, 1))
+    acc = np.tile([0.0, 0.0, 9.81], (20, 4, 1))
+    R_I[:, leg], acc[:, leg] = R_I1, acc1
+    R_I[:, wrist], acc[:, wrist] = R_I1, acc1  # the same still, tilted sensor on a wrist
+
+    def tilt_err(R):  # degrees between the estimated and the true up in the sensor frame
+        return np.degrees(np.arccos(np.clip(R[2] @ R_W[2], -1, 1)))
+
+    def run(cfg, fps):
+        calib = ImuCalibration(rig.imus, cfg, fps=fps)
+        return np.array([[tilt_err(R) for R in calib.step(R_I[t], acc=acc[t]).R_W[[leg, wrist]]]
+                         for t in range(20)])
+
+    on = run(ImuCalibConfig(), 30.0)
+    off = run(ImuCalibConfig(still_weight=0.0), 30.0)
+    no_fps = run(ImuCalibConfig(), None)
+    n = ImuCalibConfig().gravity_min_samples
+    assert on[0, 0] > 15 and np.all(on[1:, 0] < 1.0)  # frame 0 has no turn rate yet
+    assert np.all(off[: n - 1, 0] > 15) and np.all(off[n - 1:, 0] < 1.0)  # the prior: 0.5
+    np.testing.assert_allclose(on[:, 1], off[:, 1])  # a wrist: as without the weight
+    np.testing.assert_allclose(no_fps, off)
+    # the same leg turning about the vertical at 2 rad/s (|f| = g throughout): not still
+    Rz = geo.rotvec_to_matrix(np.outer(np.arange(20) * 2.0 / 30.0, [0.0, 0.0, 1.0]))
+    R_I[:, leg] = np.einsum("ji,tjk->tik", R_W, Rz)
+    acc[:, leg] = np.einsum("tji,j->ti", Rz, [0.0, 0.0, 9.81])
+    turning = run(ImuCalibConfig(), 30.0)
+    turning_off = run(ImuCalibConfig(still_weight=0.0), 30.0)
+    np.testing.assert_allclose(turning, turning_off)
+    assert np.all(turning[: n - 1, 0] > 15)
+
+
+def test_still_samples_fade_out_for_the_plain_mean():
+    """Samples that pass the stillness test but carry a horizontal acceleration (2 m/s^2: |f|
+    changes by 0.2, its direction by 11.5 degrees) bias the gravity direction at first; once
+    the plain mean has ``still_fade_samples`` samples it alone counts."""
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuOffsetCalibrator
+
+    cfg = ImuCalibConfig(still_fade_samples=40)
+    c = ImuOffsetCalibrator(cfg)
+    g = np.array([0.0, 0.0, 9.81])
+    biased = g + [2.0, 0.0, 0.0]
+    for _ in range(5):
+        c.add_gravity(biased, still=True)
+    angle = lambda v: np.degrees(np.arccos(np.clip(v @ g / np.linalg.norm(v) / 9.81, -1, 1)))  # noqa: E731
+    assert angle(c.gravity_direction) == pytest.approx(angle(biased), abs=1e-9)
+    plain = []
+    for k in range(40):  # symmetric motion: its mean is gravity
+        c.add_gravity(g + [0.5 * (-1) ** k, 0.0, 0.0])
+        plain.append(angle(c.gravity_direction))
+    assert plain[10] < plain[0] and plain[-1] < plain[10]
+    mean_plain = (5 * biased + 40 * g) / 45  # what the plain mean of all samples is
+    assert plain[-1] == pytest.approx(angle(mean_plain), abs=1e-9)
+
+
+def test_still_settings_and_state_round_trip(tmp_path):
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration, ImuOffsetCalibrator
+    from egovip.rig.headset import default_rig
+
+    for kw in ({"still_weight": -1.0}, {"still_rate_rad_s": float("nan")},
+               {"still_frames": 0}, {"still_fade_samples": 0}, {"still_acc_m_s2": True}):
+        with pytest.raises(InputError, match=r"ImuCalibConfig\.still") as e:
+            ImuCalibConfig(**kw)
+        assert "\n" not in str(e.value)
+    with pytest.raises(InputError, match="fps"):
+        ImuCalibration(default_rig(imus=4).imus, fps=0.0)
+    c = ImuOffsetCalibrator(ImuCalibConfig(k=8))
+    for k in range(6):
+        c.add_gravity(np.array([0.3, 0.0, 9.8]), still=k % 2 == 0)
+    state = c.state_dict()
+    d = ImuOffsetCalibrator(ImuCalibConfig(k=8))
+    d.load_state_dict(state)
+    np.testing.assert_array_equal(d.gravity_direction, c.gravity_direction)
+    old = {k: v for k, v in state.items() if k not in ("gs_sum", "gs_n")}  # an older file
+    e = ImuOffsetCalibrator(ImuCalibConfig(k=8))
+    e.load_state_dict(old)
+    assert e._gs_n == 0 and np.all(e._gs_sum == 0)

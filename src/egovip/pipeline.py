@@ -724,7 +724,7 @@ class Reconstructor:
         self.R_bone_sensor = (np.stack([np.asarray(m.R_bone_sensor, float) for m in mounts])
                               if mounts else np.zeros((0, 3, 3)))
         self.fusion = MultiViewFusion(rig, cfg.multiview)
-        self.calib = ImuCalibration(mounts, cfg.imu_calib) if mounts else None
+        self.calib = ImuCalibration(mounts, cfg.imu_calib, fps=fps) if mounts else None
         self.body = BodyFit(None, cfg.body_fit)
         self.legs = LegLengthFromFloor(cfg.floor)
         self.balance = QuietStandingBalance(cfg.balance, fps)

@@ -47,10 +47,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -58,7 +60,9 @@ from scipy.spatial import cKDTree
 from egovip import skeleton as sk
 from egovip.errors import InputError, require_file
 from egovip.geometry import quat_wxyz_to_matrix, wahba_from_matrix
-from egovip.sim.imu import heading_reset
+from egovip.sim.imu import GRAVITY_WORLD, heading_reset
+
+_G = float(-GRAVITY_WORLD[2])  # m/s^2
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +105,29 @@ class ImuCalibConfig:
     which a hanging limb's direction does not feel."""
     gravity_min_samples: int = 15
     """Accelerometer samples averaged before the gravity pair is used."""
+    still_weight: float = 15.0
+    """egovip addition (0: off): extra count of a sample taken while the sensor is still
+    (``still_frames`` frames in a row turning slower than ``still_rate_rad_s`` with a specific
+    force within ``still_acc_m_s2`` of g): its specific force is gravity itself, not a sample
+    of a mean that converges to it, so it counts ``1 + still_weight`` times in the mean and
+    toward ``gravity_min_samples``, at first (``still_fade_samples``). A still start fixes the
+    tilt from the first frames. Needs the frame rate (``ImuCalibration(..., fps=)``; the
+    Reconstructor passes it; without it no sample counts as still)."""
+    still_rate_rad_s: float = 1.0
+    """Turn rate below which a sensor may be still (from consecutive orientations)."""
+    still_acc_m_s2: float = 1.0
+    """Largest ``| |f| - g |`` of a still sensor's specific force."""
+    still_frames: int = 1
+    """Frames in a row both tests must pass."""
+    still_fade_samples: int = 60
+    """Plain samples after which the still samples count like any other: a sample that
+    passes the tests may still carry a horizontal acceleration (2 m/s^2 sideways changes
+    ``|f|`` by 0.2 but its direction by 12 degrees), a bias that the plain mean, unbiased over
+    time, does not have once it is long enough."""
+    still_bones: tuple[str, ...] = ("l_lower_leg", "r_lower_leg")
+    """Bones whose sensors get the stillness weight: the lower leg of a planted foot is
+    quasi-static; a thigh moves with the pelvis through the stance, and an arm slow at the end
+    of a swing is not still either."""
     hinge_weight: float = 0.05
     """egovip addition (0: off): a weak per-frame pair for the heading of leg sensors, whose
     bones the cameras rarely see. The knee and hip flex about an axis close to the pelvis's
@@ -118,6 +145,15 @@ class ImuCalibConfig:
             raise InputError("ImuCalibConfig", f"nn must be 'brute' or 'kdtree', got {self.nn!r}")
         if not 0.0 < self.decay <= 1.0:
             raise InputError("ImuCalibConfig", f"decay must be in (0, 1], got {self.decay}")
+        for name in ("still_weight", "still_rate_rad_s", "still_acc_m_s2"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
+                                           and v >= 0):
+                raise InputError(f"ImuCalibConfig.{name}", f"must be a number >= 0, got {v!r}")
+        for name in ("still_frames", "still_fade_samples"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"ImuCalibConfig.{name}", f"must be an integer >= 1, got {v!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -164,6 +200,8 @@ class ImuOffsetCalibrator:
         self.n_merged = 0
         self._g_sum = np.zeros(3)
         self._g_n = 0
+        self._gs_sum = np.zeros(3)  # the still samples' part (ImuCalibConfig.still_weight)
+        self._gs_n = 0
         self._B_hinge = np.zeros((3, 3))
         self._hinge_w = 0.0
         self._dirty = False
@@ -171,8 +209,10 @@ class ImuOffsetCalibrator:
         self._spread: float | None = None
 
     # -- state ----------------------------------------------------------------------------
-    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge")
-    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged")
+    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge", "_gs_sum")
+    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n")
+    #: state added after files were written: zero when a file has none
+    _OPTIONAL: ClassVar[dict] = {"_gs_sum": (0.0, 0.0, 0.0), "_gs_n": 0}
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything algorithm 1 has learnt (clusters, gravity and hinge sums, the offset), as
@@ -186,7 +226,8 @@ class ImuOffsetCalibrator:
     def load_state_dict(self, state: dict, source: str = "calibration state") -> None:
         k = self.config.k
         shapes = {"_x": (k, 6), "_w": (k,), "_D": (k, k), "_R_W": (3, 3), "_H": (3, 3),
-                  "_g_sum": (3,), "_B_hinge": (3, 3)}
+                  "_g_sum": (3,), "_B_hinge": (3, 3), "_gs_sum": (3,)}
+        state = {**{a.lstrip("_"): v for a, v in self._OPTIONAL.items()}, **state}
         try:
             arrays = {a: np.array(state[a.lstrip("_")], dtype=float) for a in self._ARRAYS}
             scalars = {a: np.asarray(state[a.lstrip("_")]).item() for a in self._SCALARS}
@@ -205,7 +246,7 @@ class ImuOffsetCalibrator:
             raise InputError(source, f"cluster count {scalars['_n']} is not in [0, {k}]")
         for a, v in arrays.items():
             setattr(self, a, v)
-        for a in ("_n", "_g_n", "n_samples", "n_merged"):
+        for a in ("_n", "_g_n", "_gs_n", "n_samples", "n_merged"):
             setattr(self, a, int(scalars[a]))
         self._hinge_w = float(scalars["_hinge_w"])
         n = self._n
@@ -329,9 +370,10 @@ class ImuOffsetCalibrator:
         self._dirty = True  # R^W is re-solved when next read
         return merged
 
-    def add_gravity(self, f_global: np.ndarray) -> None:
+    def add_gravity(self, f_global: np.ndarray, still: bool = False) -> None:
         """Add one accelerometer sample: the specific force in the sensor's global frame,
-        ``R^I acc`` (m/s^2); its running mean is the pair of ``gravity_weight``."""
+        ``R^I acc`` (m/s^2); its running mean is the pair of ``gravity_weight``. A ``still``
+        sample also goes into the still samples' sum (``gravity_direction``)."""
         f = np.asarray(f_global, dtype=float)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
             raise InputError("ImuOffsetCalibrator", f"acceleration must be a finite 3-vector, got {f}")
@@ -339,8 +381,22 @@ class ImuOffsetCalibrator:
             return
         self._g_sum += f
         self._g_n += 1
-        if self._g_n >= self.config.gravity_min_samples:
+        if still:
+            self._gs_sum += f
+            self._gs_n += 1
+        if self._gravity_count() >= self.config.gravity_min_samples:
             self._dirty = True
+
+    def _still_share(self) -> float:
+        """The still samples' extra weight now: ``still_weight``, fading linearly to 0 as
+        the plain mean reaches ``still_fade_samples`` samples."""
+        cfg = self.config
+        if cfg.still_weight <= 0 or not self._gs_n:
+            return 0.0
+        return cfg.still_weight * max(0.0, 1.0 - self._g_n / cfg.still_fade_samples)
+
+    def _gravity_count(self) -> float:
+        return self._g_n + self._still_share() * self._gs_n
 
     def add_axis_pair(self, a_I: np.ndarray, a_W: np.ndarray, weight: float) -> None:
         """Add a weighted pair of unit axes (sensor global frame, world) to eq. 10 (the
@@ -360,10 +416,14 @@ class ImuOffsetCalibrator:
     @property
     def gravity_direction(self) -> np.ndarray | None:
         """The mean specific-force direction in the sensor's global frame (None before
-        ``gravity_min_samples``)."""
-        if self._g_n < self.config.gravity_min_samples or not np.any(self._g_sum):
+        ``gravity_min_samples``). The still samples (``still_weight``) count ``1 +
+        still_weight`` times at first; their extra weight fades out as the plain mean, which
+        converges to gravity over any bounded motion, gathers ``still_fade_samples``."""
+        if self._gravity_count() < self.config.gravity_min_samples:
             return None
-        return self._g_sum / np.linalg.norm(self._g_sum)
+        g = self._g_sum + self._still_share() * self._gs_sum
+        n = np.linalg.norm(g)
+        return g / n if n > 0 else None
 
     def _solve(self) -> None:
         self._accept(wahba_from_matrix(self._wahba_matrix()))
@@ -439,8 +499,14 @@ class ImuCalibration:
     sequences.
     """
 
-    def __init__(self, rig_imus: Sequence, config: ImuCalibConfig | None = None) -> None:
+    def __init__(self, rig_imus: Sequence, config: ImuCalibConfig | None = None,
+                 fps: float | None = None) -> None:
         self.config = config or ImuCalibConfig()
+        if fps is not None and not (math.isfinite(fps) and fps > 0):
+            raise InputError("ImuCalibration fps", f"must be a positive number, got {fps!r}")
+        #: the frame rate for the stillness test (``ImuCalibConfig.still_weight``); None: no
+        #: turn rates, so no sample counts as still
+        self.fps = fps
         self.sites = tuple(m.site for m in rig_imus)
         if not self.sites:
             raise InputError("ImuCalibration", "the rig has no IMUs")
@@ -452,13 +518,18 @@ class ImuCalibration:
         self._tip = sk.BONE_TIP[b]
         self.calibrators = [ImuOffsetCalibrator(self.config) for _ in self.sites]
         self._hinge = np.array([bn in self.config.hinge_bones for bn in self.bones])
+        self._still_ok = np.array([bn in self.config.still_bones for bn in self.bones])
         # the sign of the rest bone's x axis along the root's (rest pose: limbs hang down)
         rest = sk.frame_from_direction(np.tile(-sk.UP, (len(b), 1)), sk.REST_TWIST_REF[b])
         self._hinge_sign = np.sign(rest[:, :, 0] @ sk.RIGHT)
+        self._R_prev = None
+        self._still_run = np.zeros(len(self.sites), int)
 
     def reset(self) -> None:
         for c in self.calibrators:
             c.reset()
+        self._R_prev: np.ndarray | None = None  # the last frame's R^I (stillness test)
+        self._still_run = np.zeros(len(self.sites), int)  # frames in a row each passed it
 
     def save(self, path: str | Path) -> Path:
         """Write what every sensor's calibration has learnt (``egovip reconstruct
@@ -546,8 +617,10 @@ class ImuCalibration:
             if a.shape != (S, 3) or not np.all(np.isfinite(a)):
                 raise InputError("acc", f"expected finite ({S}, 3) accelerations, got {a.shape}")
             f_global = np.einsum("sij,sj->si", R_I, a)
+            still = self._still(R_I, a)
             for i, c in enumerate(self.calibrators):
-                c.add_gravity(f_global[i])
+                c.add_gravity(f_global[i], bool(still[i]))
+        self._R_prev = R_I
         hw = self.config.hinge_weight
         if root_rot is not None and hw > 0 and self._hinge.any():
             Rr = np.asarray(root_rot, dtype=float)
@@ -572,6 +645,23 @@ class ImuCalibration:
             spread=np.array([c.spread for c in self.calibrators]),
             elapsed_ms=(time.perf_counter() - t0) * 1e3, R_I=R_I,
         )
+
+    def _still(self, R_I: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        """(S,) which sensors have been still for ``still_frames`` frames, this one included
+        (``ImuCalibConfig.still_weight``; all False when it is off)."""
+        cfg = self.config
+        S = len(self.sites)
+        if cfg.still_weight <= 0 or self.fps is None or not self._still_ok.any():
+            return np.zeros(S, bool)
+        if self._R_prev is None:
+            ok = np.zeros(S, bool)  # no turn rate for the first frame
+        else:
+            c = (np.einsum("sji,sji->s", self._R_prev, R_I) - 1.0) / 2.0  # cos of the turn
+            rate = np.arccos(np.clip(c, -1.0, 1.0)) * self.fps
+            ok = (rate < cfg.still_rate_rad_s) & (
+                np.abs(np.linalg.norm(acc, axis=-1) - _G) < cfg.still_acc_m_s2)
+        self._still_run = np.where(ok & self._still_ok, self._still_run + 1, 0)
+        return self._still_run >= cfg.still_frames
 
     def _visual_directions(self, joints_world, joints_valid, joint_conf, bone_lengths):
         """Unit visual directions (S, 3) of the sensors' bones and which pass the gates."""
