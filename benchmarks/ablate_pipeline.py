@@ -44,7 +44,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
   instead (``wrist.net_std_m=0.03``); ``mv.FIELD=V`` the same for ``MultiViewConfig``,
   ``arm.FIELD=V`` for ``ArmFusionConfig``, ``calib.FIELD=V`` for ``ImuCalibConfig``.
   ``no-arm-fusion``: the seen wrists and elbows as the multi-view step gives them, without
-  the forearm IMU (as before session 18)
+  the forearm IMU (as before session 18). ``no-refeature``: the orientation network's window
+  as each frame made it, with that frame's IMU calibration (as before session 18)
   (``mv.iterations=2``).
 
 ``--detections gt`` uses ``GroundTruthDetector`` (true visibility, 2 px and 2 cm noise).
@@ -118,7 +119,7 @@ def without_depth_scale(det, rig):
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
          "infer", "mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
          "oracle-thighs", "oracle-spine", "leg-prior", "balance", "no-wrist-track",
-         "no-arm-fusion"}
+         "no-arm-fusion", "no-refeature"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -285,6 +286,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         method=method, fit_shape=False, pose_params=False, orient_net=orient_net,
         infer_hidden_middle="infer" in parts, orient_mirror="mirror" in parts,
         calibration_passes=2 if "two-pass" in parts else 1,
+        orient_refeature="no-refeature" not in parts,
         orient_hold_frames=0 if "no-hold" in parts else ReconstructorConfig.orient_hold_frames,
         multiview=MultiViewConfig(length_prior="no-prior" not in parts,
                                   **({"hip_rescale_gain": 0.0} if "no-hip-rescale" in parts

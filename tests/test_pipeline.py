@@ -840,3 +840,46 @@ def test_seen_wrists_fused_with_the_forearm_imu_bring_the_arms_closer(tmp_path):
     assert err[True].mean() < err[False].mean()
     seen_arms = seen[:, arms]  # measured: 1.95 against 2.16 cm
     assert err[True][:, arms][seen_arms].mean() < 0.95 * err[False][:, arms][seen_arms].mean()
+
+
+def test_refeatured_window_equals_the_ring_buffer_when_the_calibration_holds(cap8, gt_det):
+    """``orient_refeature`` recomputes the window's IMU features with this frame's R^W. With
+    an R^W that never changes (the true offsets held fixed) that is the window each frame
+    made, so the output is the same; with the online calibration, which moves, it is not."""
+    from egovip.fusion.imu_calib import ImuCalibration
+
+    class _Fixed(ImuCalibration):
+        @property
+        def R_W(self):
+            return self.fixed
+
+    truth = np.asarray(cap8.groundtruth["imu_offsets"])
+    out = {}
+    for fixed in (True, False):
+        for rf in (True, False):
+            rec = Reconstructor(cap8.rig, _config("ours", orient_refeature=rf), fps=cap8.fps)
+            if fixed:
+                rec.calib.__class__ = _Fixed
+                rec.calib.fixed = truth[rec._imu_idx]
+            out[fixed, rf] = rec.run(cap8, detections=gt_det, progress=False).joints
+    np.testing.assert_allclose(out[True, True], out[True, False], atol=1e-5)
+    assert np.abs(out[False, True] - out[False, False]).max() > 1e-3
+
+
+def test_orientation_window_load_refuses_bad_windows():
+    from egovip.fusion.orient_net import OrientationNetwork
+
+    net = OrientationNetwork.from_file(default_orient_path())
+    F = net.n_features
+    for bad in (np.zeros((0, F)), np.zeros((net.window + 1, F)), np.zeros((3, F - 1)),
+                np.full((3, F), np.nan)):
+        with pytest.raises(InputError, match="load_window") as e:
+            net.load_window(bad)
+        assert "\n" not in str(e.value)
+    x = np.random.default_rng(0).normal(size=(net.window, F)).astype(np.float32)
+    net.reset()
+    for row in x:
+        net.push(row)
+    a = net.predict(np.eye(3))
+    net.load_window(x)
+    np.testing.assert_allclose(net.predict(np.eye(3)), a, atol=1e-6)

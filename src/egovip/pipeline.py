@@ -56,9 +56,12 @@ from egovip.fusion.body_fit import BodyFit, BodyFitConfig, BodyState
 from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
 from egovip.fusion.multiview import DetectionFrame, MultiViewConfig, MultiViewFusion
 from egovip.fusion.orient_data import (
+    ACC,
     GRAVITY_WORLD,
     LOWER_LIMB_IDX,
     LOWER_SITES,
+    OMEGA,
+    ROT,
     UPPER_BASE,
     UPPER_BONES,
     UPPER_LIMB_IDX,
@@ -66,7 +69,7 @@ from egovip.fusion.orient_data import (
     OrientFeatureBuilder,
 )
 from egovip.fusion.wrist_track import WristTrackConfig, WristTracker
-from egovip.geometry import normalize
+from egovip.geometry import matrix_to_rotvec, normalize
 from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
 
 log = logging.getLogger(__name__)
@@ -245,6 +248,11 @@ class ReconstructorConfig:
     wrist_track: WristTrackConfig = field(default_factory=WristTrackConfig)
     """``ours``: the wrist IMUs bridge the detector's gaps in the arms (egovip addition,
     ``egovip.fusion.wrist_track``, docs/pipeline.md)."""
+    orient_refeature: bool = True
+    """``ours`` (egovip addition, docs/orient_net.md): the orientation network's window
+    recomputed every frame with the current IMU calibration (its rotation, angular-velocity
+    and acceleration features), so that the window holds one ``R^W`` as the training windows
+    do, instead of the calibration of the frame each row was made in."""
     arm_fusion: ArmFusionConfig = field(default_factory=ArmFusionConfig)
     """``ours``: a seen wrist (and its elbow) fused with the forearm IMU by least squares
     (egovip addition, ``egovip.fusion.arm_fusion``, docs/pipeline.md)."""
@@ -753,6 +761,8 @@ class Reconstructor:
                              "use a 72-feature network such as the shipped orient_net_paper.onnx")
         self.features = OrientFeatureBuilder(self.fps, body_cues=body_cues,
                                              hold_frames=cfg.orient_hold_frames)
+        n_low = len(LOWER_SITES)
+        self._R_sensor_bone_low = np.swapaxes(self.R_bone_sensor[:n_low], -1, -2)
         self.report: StepReport | None = None
         self.spine_oracle_m: float | None = None
         """A known spine length (m) for diagnostics (benchmarks/ablate_pipeline.py)."""
@@ -774,6 +784,7 @@ class Reconstructor:
                 self.calib.load(self.config.calibration)
         self.body.reset()
         self.features.reset()
+        self._rf: dict | None = None  # orient_refeature's ring arrays
         self.legs.reset()
         self.balance.reset()
         if self.wrists is not None:
@@ -880,8 +891,12 @@ class Reconstructor:
                 seen = fit_valid[UPPER_TIP] & fit_valid[UPPER_BASE]
                 d_up = normalize(np.where(seen[:, None], J[UPPER_TIP] - J[UPPER_BASE], 1.0))
                 x = self.features.step(imu_res.R_world_bone[:n_low], a_world, self._R_root,
-                                       d_up, seen, **self._body_cues(frame, J, mv.valid))
-                upper = self._orient.step(x, self._R_root)
+                                       d_up, seen, **self._body_cues(frame, J, mv.valid),
+                                       imu_features=not self.config.orient_refeature)
+                if self.config.orient_refeature:
+                    upper = self._refeatured_step(x, imu_res, acc_used[:n_low])
+                else:
+                    upper = self._orient.step(x, self._R_root)
                 bone_rot[UPPER_LIMB_IDX] = upper
                 if self.wrists is not None:  # WristTrackConfig: the IMU over detector gaps
                     bl = mv.bone_lengths
@@ -938,6 +953,47 @@ class Reconstructor:
         self.report = StepReport(det, mv, imu_res, upper, timings, latency, float(frame.t),
                                  arm_w)
         return state
+
+    def _refeatured_step(self, x: np.ndarray, imu_res, acc: np.ndarray) -> np.ndarray:
+        """``orient_refeature``: this frame's features ``x`` join the window, whose rotation,
+        angular-velocity and acceleration blocks are then recomputed from each frame's
+        ``R^I (R^SI)^-1``, ``R^I acc`` and root with this frame's ``R^W`` (the rest, visual
+        directions and body cues, as made), and the network runs on it. The last
+        ``window + 1`` frames are kept in ring arrays (the extra one for the first row's
+        angular velocity)."""
+        n_low = len(LOWER_SITES)
+        win = self._orient.window
+        W1 = win + 1
+        if self._rf is None:
+            self._rf = {"M": np.zeros((W1, n_low, 3, 3)), "u": np.zeros((W1, n_low, 3)),
+                        "P": np.zeros((W1, 3, 3)), "X": np.zeros((W1, len(x)), np.float32),
+                        "n": 0}
+        rf = self._rf
+        R_I = imu_res.R_I[:n_low]
+        k = rf["n"] % W1
+        rf["M"][k] = R_I @ self._R_sensor_bone_low
+        rf["u"][k] = (R_I @ acc[:, :, None])[..., 0]
+        rf["P"][k] = self._R_root.T
+        rf["X"][k] = x
+        rf["n"] += 1
+        n = min(rf["n"], W1)
+        order = (np.arange(rf["n"] - n, rf["n"])) % W1  # oldest first
+        A = rf["P"][order][:, None] @ imu_res.R_W[:n_low][None]  # (n, 4, 3, 3): R_root^T R^W
+        R_N = A @ rf["M"][order]  # eq. 11 with this frame's R^W
+        a_N = (A @ rf["u"][order][..., None])[..., 0] + (rf["P"][order] @ GRAVITY_WORLD)[:, None]
+        omega = matrix_to_rotvec(R_N[1:] @ np.swapaxes(R_N[:-1], -1, -2)) * self.fps
+        first_ever = rf["n"] <= win  # then the window starts at the first frame: no velocity
+        m = min(n, win)
+        X = rf["X"][order[n - m:]].copy()
+        X[:, ROT] = R_N[n - m:].reshape(m, 36)
+        if first_ever:
+            X[0, OMEGA] = 0.0
+            X[1:, OMEGA] = omega.reshape(-1, 12)
+        else:
+            X[:, OMEGA] = omega.reshape(m, 12)
+        X[:, ACC] = a_N[n - m:].reshape(m, 12)
+        self._orient.load_window(X)
+        return self._orient.predict(self._R_root)
 
     def _fuse_seen_arms(self, J: np.ndarray, fit_valid: np.ndarray, bone_rot: np.ndarray,
                         lengths: np.ndarray, calib_samples: np.ndarray

@@ -333,8 +333,13 @@ class OrientFeatureBuilder:
         p_world_head: np.ndarray | None = None,
         head_drop_m: float | None = None,
         hip_ratio: float | None = None,
+        imu_features: bool = True,
     ) -> np.ndarray:
-        """(4, 3, 3), (4, 3), (3, 3), (4, 3), (4,) [, (3,), float, float] -> (72,) or (77,)."""
+        """(4, 3, 3), (4, 3), (3, 3), (4, 3), (4,) [, (3,), float, float] -> (72,) or (77,).
+
+        ``imu_features=False`` leaves the rotation, angular-velocity and acceleration blocks
+        at 0 (the caller recomputes them: ``ReconstructorConfig.orient_refeature``); the
+        visual block, its hold and the body cues are as always."""
         shapes = {"R_world_lower": (R_world_lower, (4, 3, 3)),
                   "a_world_lower": (a_world_lower, (4, 3)),
                   "R_world_root": (R_world_root, (3, 3)),
@@ -348,10 +353,16 @@ class OrientFeatureBuilder:
             d_world_upper, seen_upper, self._age = _hold_step(
                 np.asarray(d_world_upper, float), np.asarray(seen_upper, bool), self._d_last,
                 self._age, self.hold_frames)
-        x = orient_features(np.asarray(R_world_lower)[None], np.asarray(a_world_lower)[None],
-                            np.asarray(R_world_root)[None], np.asarray(d_world_upper)[None],
-                            np.asarray(seen_upper)[None], self.fps, self._R_N_prev)
-        self._R_N_prev = (R_world_root.T @ R_world_lower).copy()
+        if imu_features:
+            x = orient_features(np.asarray(R_world_lower)[None], np.asarray(a_world_lower)[None],
+                                np.asarray(R_world_root)[None], np.asarray(d_world_upper)[None],
+                                np.asarray(seen_upper)[None], self.fps, self._R_N_prev)
+            self._R_N_prev = (R_world_root.T @ R_world_lower).copy()
+        else:
+            x = np.zeros((1, N_FEATURES))
+            d_N = np.asarray(d_world_upper, float) @ np.asarray(R_world_root, float)
+            x[0, VIS_DIR] = encode_visual(d_N, seen_upper).reshape(12)
+            self._R_N_prev = None
         if not self.body_cues:
             return x[0]
         cues = {"p_world_head": p_world_head, "head_drop_m": head_drop_m,

@@ -627,6 +627,24 @@ class OrientationNetwork:
             raise InputError("OrientationNetwork.step",
                              f"R_world_root must be (3, 3), got {R_world_root.shape}")
         self.push(features_t)
+        return self.predict(R_world_root)
+
+    def load_window(self, window: np.ndarray) -> None:
+        """Replace the window with ``window`` (k, F), oldest frame first, k <= ``window``
+        (``ReconstructorConfig.orient_refeature``: the past frames' features recomputed with
+        the current IMU calibration)."""
+        x = np.asarray(window, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != self.n_features or not 1 <= len(x) <= self.window \
+                or not np.all(np.isfinite(x)):
+            raise InputError("OrientationNetwork.load_window", f"window must be (1..{self.window}, "
+                             f"{self.n_features}) finite, got {x.shape}")
+        self._buf[: len(x)] = x
+        self._count = len(x)
+        self._head = 0
+
+    def predict(self, R_world_root: np.ndarray) -> np.ndarray:
+        """The upper-bone rotations (4, 3, 3) in the world from the current window."""
+        R_world_root = np.asarray(R_world_root, dtype=float)
         w = self.window_features()
         if not self.mirror:
             y = self._step_session.run(None, {"x": w[None]})[0][0]
