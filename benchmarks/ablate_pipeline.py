@@ -146,8 +146,19 @@ class _TrueUpperBones:
         self.net.reset()
         self.i = 0
 
+    @property
+    def window(self) -> int:
+        return self.net.window
+
+    def load_window(self, X) -> None:  # ReconstructorConfig.orient_refeature
+        self.net.load_window(X)
+
     def step(self, x, R_root):
-        out = np.array(self.net.step(x, R_root))
+        self.net.push(x)
+        return self.predict(R_root)
+
+    def predict(self, R_root):
+        out = np.array(self.net.predict(R_root))
         true = self.bone_rot[self.i][UPPER_LIMB_IDX][self.which]
         if self.fraction >= 1.0:
             out[self.which] = true

@@ -453,7 +453,9 @@ def test_body_cue_network_gets_the_headset_and_hip_cues_online(cap8, gt_det, tmp
     # Without a floor and without an explicit network, the shipped 72-feature one is used.
     no_floor = Reconstructor(cap8.rig, _config("ours", floor=FloorConfig(floor_z=None)))
     assert not no_floor._orient.body_cues and no_floor.features.n_features == 72
-    rec = Reconstructor(cap8.rig, _config("ours", orient_net=path), fps=cap8.fps)
+    # the features as each frame makes them (the refeatured window would bypass step)
+    rec = Reconstructor(cap8.rig, _config("ours", orient_net=path, orient_refeature=False),
+                        fps=cap8.fps)
     seen_x, roots, hips = [], [], []
     step = rec._orient.step
 
@@ -475,7 +477,8 @@ def test_body_cue_network_gets_the_headset_and_hip_cues_online(cap8, gt_det, tmp
     H = np.array(WearerHeight().series(p[:, 2]))
     np.testing.assert_allclose(x[:, 75], p[:, 2] - H, atol=1e-9)
     np.testing.assert_allclose(x[:, 76], np.array(hips) / H, atol=1e-9)
-    online = Reconstructor(cap8.rig, _config("ours", orient_net=path), fps=cap8.fps)
+    online = Reconstructor(cap8.rig, _config("ours", orient_net=path, orient_refeature=False),
+                           fps=cap8.fps)
     for i in range(cap8.n_frames):
         state = online.step(frame_from_capture(cap8, i, gt_det.frame(i)))
         np.testing.assert_array_equal(state.bone_rot, offline.bone_rot[i])
