@@ -833,3 +833,24 @@ def test_still_settings_and_state_round_trip(tmp_path):
     e = ImuOffsetCalibrator(ImuCalibConfig(k=8))
     e.load_state_dict(old)
     assert e._gs_n == 0 and np.all(e._gs_sum == 0)
+
+
+def test_stillness_test_counts_frames_in_a_row_per_sensor():
+    """Two sensors at rest, the second starts turning at 2 rad/s at frame 4; a frame without
+    accelerations or with a NaN one breaks every run; a bad frame rate is refused."""
+    from egovip.fusion.imu_calib import StillnessTest
+
+    st = StillnessTest(30.0, rate_max=1.0, acc_tol=1.0, frames=3)
+    acc = np.array([[0.0, 0.0, 9.81], [0.0, 0.3, 9.7]])
+    got = []
+    for t in range(8):
+        R = np.stack([np.eye(3), geo.rotvec_to_matrix(np.array([0.0, 0.0, 2.0 * max(t - 3, 0) / 30]))])
+        got.append(st.step(R, acc).tolist())
+    assert got[:3] == [[False, False]] * 3  # frame 0 has no turn rate; then 2 still frames
+    assert got[3] == [True, True] and got[4:] == [[True, False]] * 4
+    R = np.stack([np.eye(3)] * 2)
+    assert not st.step(R, None).any() and not st.step(R, acc).any()  # the run starts again
+    assert not st.step(R, np.full((2, 3), np.nan)).any()
+    for bad in (0.0, float("nan"), "30"):
+        with pytest.raises(InputError, match="fps"):
+            StillnessTest(bad, 1.0, 1.0, 3)

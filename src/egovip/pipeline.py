@@ -53,7 +53,7 @@ from egovip import skeleton as sk
 from egovip.errors import InputError, load_npz
 from egovip.fusion.arm_fusion import ArmFusionConfig, fuse_seen_arm
 from egovip.fusion.body_fit import BodyFit, BodyFitConfig, BodyState
-from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
+from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration, StillnessTest
 from egovip.fusion.multiview import DetectionFrame, MultiViewConfig, MultiViewFusion
 from egovip.fusion.orient_data import (
     ACC,
@@ -579,7 +579,6 @@ _M_HEAD, _M_TRUNK, _M_UPPER_ARM, _M_FOREARM = 0.08, 0.50, 0.028, 0.022
 _HEAD_ABOVE_NECK = np.array([0.0, 0.0, 0.12])
 _LEG_JOINTS = [(sk.J[f"{s}_hip"], sk.J[f"{s}_knee"], sk.J[f"{s}_ankle"],
                 sk.LIMB_BONES.index(f"{s}_thigh"), sk.B[f"{s}_thigh"]) for s in "lr"]
-_G = 9.81
 
 
 def _upper_body_weights() -> np.ndarray:
@@ -623,38 +622,20 @@ class QuietStandingBalance:
     def __init__(self, config: BalanceConfig, fps: float) -> None:
         self.config = config
         self.fps = float(fps)
+        self._stillness = StillnessTest(fps, config.rate_max, config.acc_tol,
+                                        config.still_frames)
         self.reset()
 
     def reset(self) -> None:
-        self._R_prev: np.ndarray | None = None
-        self._still = 0
+        self._stillness.reset()
         #: the forward move of the ankles applied in the last frame (m)
         self.shift_m = 0.0
         #: the last frame counted as quiet standing
         self.standing = False
 
     def _is_still(self, R_I: np.ndarray, acc: np.ndarray | None) -> bool:
-        cfg = self.config
-        still = acc is not None
-        if still:
-            for x, y, z in np.asarray(acc, float).tolist():
-                f = math.sqrt(x * x + y * y + z * z)
-                if not (math.isfinite(f) and abs(f - _G) < cfg.acc_tol):
-                    still = False
-                    break
-        R_I = np.array(R_I, dtype=float)
-        if self._R_prev is not None and still:
-            # the angle of R_prev^T R_I from its trace, sum(R_prev * R_I)
-            for tr in (self._R_prev * R_I).reshape(len(R_I), 9).sum(axis=1).tolist():
-                cos = min(max((tr - 1.0) / 2.0, -1.0), 1.0)
-                if not math.acos(cos) * self.fps < cfg.rate_max:
-                    still = False
-                    break
-        else:
-            still = False
-        self._R_prev = R_I
-        self._still = self._still + 1 if still else 0
-        return self._still >= cfg.still_frames
+        """Both ankle sensors still for ``still_frames`` frames (``StillnessTest``)."""
+        return bool(self._stillness.step(R_I, acc).all())
 
     def step(self, state: BodyState, R_I_ankles: np.ndarray, acc_ankles: np.ndarray | None,
              lengths: np.ndarray) -> None:

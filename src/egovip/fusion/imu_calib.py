@@ -491,6 +491,45 @@ class ImuCalibResult:
         return heading_reset(self.R_W)
 
 
+class StillnessTest:
+    """Which of S sensors have been still for ``frames`` frames in a row: turning slower than
+    ``rate_max`` rad/s (the angle between consecutive reported orientations ``R^I``, times the
+    frame rate) with a specific force whose norm is within ``acc_tol`` m/s^2 of g. The first
+    frame (no turn rate yet) and a missing or non-finite acceleration count as not still.
+
+    Used by the calibration's still start (``ImuCalibConfig.still_*``) and by the pipeline's
+    quiet-standing prior (``BalanceConfig``, all ankle sensors still)."""
+
+    def __init__(self, fps: float, rate_max: float, acc_tol: float, frames: int) -> None:
+        if isinstance(fps, bool) or not (isinstance(fps, int | float) and math.isfinite(fps)
+                                         and fps > 0):
+            raise InputError("StillnessTest fps", f"must be a positive number, got {fps!r}")
+        self.fps = float(fps)
+        self.rate_max, self.acc_tol, self.frames = float(rate_max), float(acc_tol), int(frames)
+        self.reset()
+
+    def reset(self) -> None:
+        self._R_prev: np.ndarray | None = None  # the last frame's R^I
+        self._run: np.ndarray | None = None  # frames in a row each sensor passed
+
+    def step(self, R_I: np.ndarray, acc: np.ndarray | None) -> np.ndarray:
+        """(S, 3, 3) orientations and (S, 3) specific forces (or None) -> (S,) still."""
+        R_I = np.array(R_I, dtype=float)
+        if self._run is None or len(self._run) != len(R_I):
+            self._run = np.zeros(len(R_I), int)
+        if self._R_prev is None or acc is None:
+            ok = np.zeros(len(R_I), bool)
+        else:
+            c = (np.einsum("sij,sij->s", self._R_prev, R_I) - 1.0) / 2.0  # cos of the turn
+            with np.errstate(invalid="ignore"):
+                rate = np.arccos(np.clip(c, -1.0, 1.0)) * self.fps
+                f = np.linalg.norm(np.asarray(acc, dtype=float), axis=-1)
+                ok = (rate < self.rate_max) & (np.abs(f - _G) < self.acc_tol)
+        self._R_prev = R_I
+        self._run = np.where(ok, self._run + 1, 0)
+        return self._run >= self.frames
+
+
 class ImuCalibration:
     """The calibration of every sensor of the rig (paper 4.4): one
     :class:`ImuOffsetCalibrator` per IMU, fed with visual directions from the fused joints.
@@ -502,7 +541,8 @@ class ImuCalibration:
     def __init__(self, rig_imus: Sequence, config: ImuCalibConfig | None = None,
                  fps: float | None = None) -> None:
         self.config = config or ImuCalibConfig()
-        if fps is not None and not (math.isfinite(fps) and fps > 0):
+        if fps is not None and (isinstance(fps, bool) or not isinstance(fps, int | float)
+                                or not (math.isfinite(fps) and fps > 0)):
             raise InputError("ImuCalibration fps", f"must be a positive number, got {fps!r}")
         #: the frame rate for the stillness test (``ImuCalibConfig.still_weight``); None: no
         #: turn rates, so no sample counts as still
@@ -522,14 +562,17 @@ class ImuCalibration:
         # the sign of the rest bone's x axis along the root's (rest pose: limbs hang down)
         rest = sk.frame_from_direction(np.tile(-sk.UP, (len(b), 1)), sk.REST_TWIST_REF[b])
         self._hinge_sign = np.sign(rest[:, :, 0] @ sk.RIGHT)
-        self._R_prev = None
-        self._still_run = np.zeros(len(self.sites), int)
+        cfg = self.config
+        self._stillness = (StillnessTest(fps, cfg.still_rate_rad_s, cfg.still_acc_m_s2,
+                                         cfg.still_frames)
+                           if fps is not None and cfg.still_weight > 0 and self._still_ok.any()
+                           else None)
 
     def reset(self) -> None:
         for c in self.calibrators:
             c.reset()
-        self._R_prev: np.ndarray | None = None  # the last frame's R^I (stillness test)
-        self._still_run = np.zeros(len(self.sites), int)  # frames in a row each passed it
+        if self._stillness is not None:
+            self._stillness.reset()
 
     def save(self, path: str | Path) -> Path:
         """Write what every sensor's calibration has learnt (``egovip reconstruct
@@ -617,10 +660,12 @@ class ImuCalibration:
             if a.shape != (S, 3) or not np.all(np.isfinite(a)):
                 raise InputError("acc", f"expected finite ({S}, 3) accelerations, got {a.shape}")
             f_global = np.einsum("sij,sj->si", R_I, a)
-            still = self._still(R_I, a)
+            still = (self._stillness.step(R_I, a) & self._still_ok
+                     if self._stillness is not None else np.zeros(S, bool))
             for i, c in enumerate(self.calibrators):
                 c.add_gravity(f_global[i], bool(still[i]))
-        self._R_prev = R_I
+        elif self._stillness is not None:
+            self._stillness.step(R_I, None)  # keeps the turn rate to the next frame
         hw = self.config.hinge_weight
         if root_rot is not None and hw > 0 and self._hinge.any():
             Rr = np.asarray(root_rot, dtype=float)
@@ -645,23 +690,6 @@ class ImuCalibration:
             spread=np.array([c.spread for c in self.calibrators]),
             elapsed_ms=(time.perf_counter() - t0) * 1e3, R_I=R_I,
         )
-
-    def _still(self, R_I: np.ndarray, acc: np.ndarray) -> np.ndarray:
-        """(S,) which sensors have been still for ``still_frames`` frames, this one included
-        (``ImuCalibConfig.still_weight``; all False when it is off)."""
-        cfg = self.config
-        S = len(self.sites)
-        if cfg.still_weight <= 0 or self.fps is None or not self._still_ok.any():
-            return np.zeros(S, bool)
-        if self._R_prev is None:
-            ok = np.zeros(S, bool)  # no turn rate for the first frame
-        else:
-            c = (np.einsum("sji,sji->s", self._R_prev, R_I) - 1.0) / 2.0  # cos of the turn
-            rate = np.arccos(np.clip(c, -1.0, 1.0)) * self.fps
-            ok = (rate < cfg.still_rate_rad_s) & (
-                np.abs(np.linalg.norm(acc, axis=-1) - _G) < cfg.still_acc_m_s2)
-        self._still_run = np.where(ok & self._still_ok, self._still_run + 1, 0)
-        return self._still_run >= cfg.still_frames
 
     def _visual_directions(self, joints_world, joints_valid, joint_conf, bone_lengths):
         """Unit visual directions (S, 3) of the sensors' bones and which pass the gates."""
