@@ -101,7 +101,8 @@ class ArmFusionConfig:
         return a * a, b * b, c * c
 
     def shares(self, elbow_seen: bool, calib_samples: int = 10**9) -> tuple[float, float]:
-        """``(s_e^2 / S, s_w^2 / S)``: the elbow's and the wrist's shares of ``r``."""
+        """``(s_e^2 / S, s_w^2 / S)``: the elbow's and the wrist's shares of ``r`` (default:
+        a converged calibration)."""
         a2, b2, c2 = self.variances(elbow_seen, calib_samples)
         S = a2 + b2 + c2
         return a2 / S, b2 / S
