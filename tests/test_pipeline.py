@@ -254,12 +254,6 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
                  "--detections", str(det), "--no-shape", "--no-wrist-track"]) == 0
     assert load_result(off).config["reconstructor"]["wrist_track"]["enabled"] is False
-    capsys.readouterr()
-    assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
-                 "--method", "ours8", "--no-wrist-track"]) == 2
-    err = capsys.readouterr().err
-    assert "--no-wrist-track" in err and len(err.strip().splitlines()) == 1
-    assert not bad.exists()
     # --no-arm-fusion: saved with the result, moves the seen arms back; for ours only
     assert load_result(out).config["reconstructor"]["arm_fusion"]["enabled"] is True
     fused = tmp_path / "fused.npz"
@@ -274,12 +268,14 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert seen.any()
     moved = np.linalg.norm(a.joints[:, wrists] - b.joints[:, wrists], axis=-1) > 1e-6
     assert moved[seen].mean() > 0.75  # the fusion moves most seen wrists (0.87; the gate, the rest)
-    capsys.readouterr()
-    assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
-                 "--method", "ours8", "--no-arm-fusion"]) == 2
-    err = capsys.readouterr().err
-    assert "--no-arm-fusion" in err and len(err.strip().splitlines()) == 1
-    assert not bad.exists()
+    # both flags are for ours only: ours8 refuses each in one line and writes nothing
+    for flag in ("--no-wrist-track", "--no-arm-fusion"):
+        capsys.readouterr()
+        assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections",
+                     str(det), "--method", "ours8", flag]) == 2
+        err = capsys.readouterr().err
+        assert flag in err and len(err.strip().splitlines()) == 1, flag
+        assert not bad.exists()
 
 
 def test_the_shipped_orientation_network_exists():
