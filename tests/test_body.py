@@ -422,3 +422,22 @@ def test_remove_intermediate_files(tmp_path):
     other.write_text("not anny's")
     assert remove_intermediate_files(tmp_path) == 200
     assert keep.exists() and other.exists() and not any(p.exists() for p in drop)
+
+
+def test_shape_ranges_narrow_the_random_bodies_and_bad_ranges_are_one_line():
+    from egovip.body import parse_shape_ranges
+
+    ranges = parse_shape_ranges(["weight=0.8:0.9", "muscle=0.1:0.3", "height=0.5:0.5"])
+    assert ranges == {"weight": (0.8, 0.9), "muscle": (0.1, 0.3), "height": (0.5, 0.5)}
+    plain = [Shape.random(np.random.default_rng(s)) for s in range(50)]
+    heavy = [Shape.random(np.random.default_rng(s), ranges) for s in range(50)]
+    for p, h in zip(plain, heavy):
+        assert 0.8 <= h.weight <= 0.9 and 0.1 <= h.muscle <= 0.3 and h.height == 0.5
+        assert (h.gender, h.age, h.proportions) == (p.gender, p.age, p.proportions)
+    assert sum(0.8 <= p.weight <= 0.9 and p.muscle <= 0.3 for p in plain) < 10
+    assert Shape.random(np.random.default_rng(3), {}) == Shape.random(np.random.default_rng(3))
+    for bad, message in [(["weight"], "NAME=LO:HI"), (["weight=a:b"], "numbers"),
+                         (["waist=0.1:0.2"], "unknown phenotype 'waist'"),
+                         (["weight=0.9:0.8"], "lo <= hi"), (["weight=0.5:1.5"], "lo <= hi")]:
+        with pytest.raises(InputError, match=message):
+            parse_shape_ranges(bad)

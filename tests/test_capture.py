@@ -147,6 +147,18 @@ def test_cli_synth_bad_motion_is_one_line(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_cli_bad_shape_range_is_one_line(tmp_path):
+    exe = Path(sys.executable).with_name("egovip")
+    for cmd in (["synth", "--motion", "walk", "--out", str(tmp_path / "x")],
+                ["compare", "--motions", "walk", "--out", str(tmp_path / "c")]):
+        r = subprocess.run([str(exe), *cmd, "--shape-range", "weight=0.9:0.2"],
+                           capture_output=True, text=True)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.startswith("egovip: error: --shape-range: weight: need 0 <= lo <= hi")
+        assert r.stderr.count("\n") == 1
+    assert not (tmp_path / "x").exists() and not (tmp_path / "c").exists()
+
+
 def test_synth_from_an_asf_amc_file(tmp_path):
     """``egovip synth`` takes a CMU ASF/AMC pair (NN.asf found beside NN_MM.amc)."""
     from test_motion_import import ROOT_Y, amc_text, asf_text

@@ -137,3 +137,33 @@ def test_splits_filter_builds_only_those_clips_and_bad_values_are_refused(tmp_pa
         build_dataset(["walk"], tmp_path / "x", DatasetConfig(splits=("training",)))
     with pytest.raises(InputError, match="first_body"):
         build_dataset(["walk"], tmp_path / "x", DatasetConfig(first_body=-1))
+
+
+def test_shape_ranges_give_those_bodies_and_a_folder_keeps_its_ranges(tmp_path):
+    """``shape_ranges`` (``--shape-range``) draws each body's phenotypes from the given ranges;
+    the phenotypes left out are the ones the same job gets without ranges (same draws), and a
+    folder built with other ranges is refused rather than mixed."""
+    base = DatasetConfig(seconds=0.3, workers=1, image_stride=0, imus=4, mirror=False,
+                         bodies_per_clip=2)
+    heavy = DatasetConfig(**{**base.__dict__, "shape_ranges": {"weight": (0.85, 0.9),
+                                                                "muscle": (0.1, 0.2)}})
+    build_dataset(["walk"], tmp_path / "plain", base)
+    build_dataset(["walk"], tmp_path / "heavy", heavy)
+    split = split_of("walk")
+
+    def shape(folder, job):
+        src = np.load(tmp_path / folder / "sequences" / split / f"{job}.npz")["source"]
+        return json.loads(str(src))["shape"]
+
+    for job in ("walk__b0", "walk__b1"):
+        p, h = shape("plain", job), shape("heavy", job)
+        assert 0.85 <= h["weight"] <= 0.9 and 0.1 <= h["muscle"] <= 0.2
+        assert not (0.85 <= p["weight"] <= 0.9 and 0.1 <= p["muscle"] <= 0.2)
+        for k in ("gender", "age", "height", "proportions"):
+            assert h[k] == pytest.approx(p[k]), k
+    manifest = json.loads((tmp_path / "heavy" / "dataset.json").read_text())
+    assert manifest["config"]["shape_ranges"] == {"weight": [0.85, 0.9], "muscle": [0.1, 0.2]}
+    with pytest.raises(InputError, match="shape ranges"):
+        build_dataset(["walk"], tmp_path / "heavy", base)
+    with pytest.raises(InputError, match="shape ranges"):
+        build_dataset(["walk"], tmp_path / "plain", heavy)

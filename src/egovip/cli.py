@@ -73,11 +73,13 @@ def _cmd_body_prepare(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- synth
 def _cmd_synth(args: argparse.Namespace) -> int:
+    from egovip.body.anny_model import parse_shape_ranges
     from egovip.motion import load_any
     from egovip.sim.synth import SynthConfig, synthesize
 
     cfg = SynthConfig(seconds=args.seconds, seed=args.seed, imus=args.imus,
-                      image_format=args.image_format)
+                      image_format=args.image_format,
+                      shape_ranges=parse_shape_ranges(args.shape_range) or None)
     motion = load_any(args.motion, preset=args.preset, mapping=args.mapping,
                       skeleton_file=args.skeleton, seconds=args.seconds or 8.0, seed=args.seed)
     out = synthesize(motion, Path(args.out), cfg)
@@ -86,6 +88,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
+    from egovip.body.anny_model import parse_shape_ranges
     from egovip.sim.dataset import DatasetConfig, build_dataset
 
     cfg = DatasetConfig(
@@ -93,7 +96,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
         bodies_per_clip=args.bodies, first_body=args.first_body, image_stride=args.image_stride,
         splits=tuple(args.splits.split(",")), test_fraction=args.test_fraction,
         val_fraction=args.val_fraction,
-        max_clips=args.max_clips,
+        max_clips=args.max_clips, shape_ranges=parse_shape_ranges(args.shape_range) or None,
     )
     summary = build_dataset(args.motions, Path(args.out), cfg)
     sys.stdout.write(json.dumps(summary, indent=2) + "\n")
@@ -477,6 +480,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    def shape_range_arg(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--shape-range", nargs="+", default=None, metavar="NAME=LO:HI",
+                       help="random bodies from these phenotype ranges instead of the adult ones "
+                       "(gender, age, muscle, weight, height, proportions in [0, 1]), e.g. "
+                       "weight=0.75:0.9 muscle=0.1:0.4")
+
     def motion_source_args(q: argparse.ArgumentParser) -> None:
         q.add_argument("--preset", choices=["bandai", "cmu", "mixamo"],
                        help="joint-name mapping preset (default: chosen from the joint names)")
@@ -501,6 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--imus", type=int, choices=[4, 8], default=4)
     s.add_argument("--image-format", choices=["png", "jpg"], default="png")
+    shape_range_arg(s)
     motion_source_args(s)
     s.set_defaults(func=_cmd_synth)
 
@@ -523,6 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--test-fraction", type=float, default=0.15)
     ds.add_argument("--val-fraction", type=float, default=0.05)
     ds.add_argument("--max-clips", type=int, default=None)
+    shape_range_arg(ds)
     ds.set_defaults(func=_cmd_dataset)
 
     st = sub.add_parser("stats", help="visibility statistics report (Markdown) over motions")
@@ -802,6 +813,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--methods", default="hg3d,dip,ours,ours8", help="comma-separated")
     cp.add_argument("--threads", type=int, default=2, help="detector threads")
     cp.add_argument("--lod", default="full", choices=["full", "low"], help="rendered mesh detail")
+    shape_range_arg(cp)
     cp.set_defaults(func=_cmd_compare)
 
     ev = sub.add_parser("eval", help="score a result (egovip reconstruct) or detections "

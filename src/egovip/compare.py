@@ -63,6 +63,9 @@ class CompareConfig:
     threads: int = 2
     time_plot_clip: str | None = None
     """The clip of the error-over-time plot (default: the first)."""
+    shape_ranges: dict | None = None
+    """``{phenotype: (lo, hi)}`` for the captures' random bodies (``Shape.random``), e.g. a
+    held-out set of heavy bodies; None: the adult ranges."""
 
     def __post_init__(self) -> None:
         bad = [m for m in self.methods if m not in ALL_METHODS]
@@ -70,6 +73,11 @@ class CompareConfig:
             raise InputError("--methods", f"unknown {', '.join(bad)}; choose from {', '.join(ALL_METHODS)}")
         if not self.motions:
             raise InputError("--motions", "no motions given")
+        if self.shape_ranges is not None:
+            from egovip.body.anny_model import check_shape_ranges
+
+            object.__setattr__(self, "shape_ranges",
+                               check_shape_ranges(self.shape_ranges, "--shape-range") or None)
 
 
 @dataclass
@@ -114,7 +122,8 @@ def _make_capture(motion: str, folder: Path, cfg: CompareConfig, index: int) -> 
     motion_obj = load_any(motion, seconds=cfg.seconds or 8.0, seed=cfg.seed + index)
     synthesize(motion_obj, folder,
                SynthConfig(seconds=cfg.seconds, seed=cfg.seed + index, imus=8,
-                           image_format=cfg.image_format, lod=cfg.lod))
+                           image_format=cfg.image_format, lod=cfg.lod,
+                           shape_ranges=cfg.shape_ranges))
     return folder
 
 
@@ -494,9 +503,12 @@ def write_plots(folder: Path, reports: dict, errors: dict, time_series: dict, cl
 def cli_compare(args) -> int:
     import sys
 
+    from egovip.body.anny_model import parse_shape_ranges
+
     cfg = CompareConfig(motions=tuple(args.motions), out=args.out, seconds=args.seconds,
                         seed=args.seed, methods=tuple(args.methods.split(",")),
-                        threads=args.threads, lod=args.lod)
+                        threads=args.threads, lod=args.lod,
+                        shape_ranges=parse_shape_ranges(args.shape_range) or None)
     report = run_compare(cfg)
     header, rows = table2_rows(list(report["methods"].values()))
     sys.stdout.write(markdown_table(header, rows) + "\n")

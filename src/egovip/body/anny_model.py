@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar
@@ -250,14 +251,60 @@ class Shape:
         return {n: float(getattr(self, n)) for n in self.LABELS}
 
     @classmethod
-    def random(cls, rng: np.random.Generator) -> Shape:
-        """An adult over a wide range of stature, weight, gender and age (``RANDOM_RANGES``)."""
-        v = {n: float(rng.uniform(lo, hi)) for n, (lo, hi) in cls.RANDOM_RANGES.items()}
+    def random(cls, rng: np.random.Generator, ranges: Mapping[str, Sequence[float]] | None = None
+               ) -> Shape:
+        """An adult over a wide range of stature, weight, gender and age (``RANDOM_RANGES``).
+
+        ``ranges`` narrows (or moves) phenotypes to ``{name: (lo, hi)}``, e.g. ``{"weight":
+        (0.75, 0.9)}`` for heavy bodies (``check_shape_ranges``). A ``height`` range replaces
+        the gender-dependent one. The random draws are the same in number and order with or
+        without ``ranges``, so a phenotype left out is the one the same seed gives without."""
+        ranges = check_shape_ranges(ranges)
+        v = {}
+        for n, (lo, hi) in cls.RANDOM_RANGES.items():
+            lo, hi = ranges.get(n, (lo, hi))
+            v[n] = float(rng.uniform(lo, hi))
         g = v["gender"]
         lo = (1 - g) * cls.RANDOM_HEIGHT_MALE[0] + g * cls.RANDOM_HEIGHT_FEMALE[0]
         hi = (1 - g) * cls.RANDOM_HEIGHT_MALE[1] + g * cls.RANDOM_HEIGHT_FEMALE[1]
+        lo, hi = ranges.get("height", (lo, hi))
         v["height"] = float(rng.uniform(lo, hi))
         return cls(**v)
+
+
+def check_shape_ranges(ranges: Mapping[str, Sequence[float]] | None,
+                       source: str = "shape ranges") -> dict[str, tuple[float, float]]:
+    """``{phenotype: (lo, hi)}`` checked: known names (``Shape.LABELS``), 0 <= lo <= hi <= 1.
+    None gives ``{}``. Lists (from JSON) become tuples."""
+    out: dict[str, tuple[float, float]] = {}
+    for name, r in (ranges or {}).items():
+        if name not in Shape.LABELS:
+            raise InputError(source, f"unknown phenotype {name!r}; choose from "
+                             f"{', '.join(Shape.LABELS)}")
+        try:
+            lo, hi = (float(x) for x in r)
+        except (TypeError, ValueError):
+            raise InputError(source, f"{name}: expected two numbers (lo, hi), got {r!r}") from None
+        if not (0.0 <= lo <= hi <= 1.0):
+            raise InputError(source, f"{name}: need 0 <= lo <= hi <= 1, got {lo:g}:{hi:g}")
+        out[name] = (lo, hi)
+    return out
+
+
+def parse_shape_ranges(items: Sequence[str] | None, source: str = "--shape-range"
+                       ) -> dict[str, tuple[float, float]]:
+    """``["weight=0.75:0.9", "muscle=0.1:0.4"]`` (the CLI's form) -> checked ranges."""
+    out: dict[str, tuple[float, float]] = {}
+    for item in items or ():
+        name, eq, rest = str(item).partition("=")
+        lo, colon, hi = rest.partition(":")
+        if not eq or not colon:
+            raise InputError(source, f"{item!r}: expected NAME=LO:HI, e.g. weight=0.75:0.9")
+        try:
+            out[name.strip()] = (float(lo), float(hi))
+        except ValueError:
+            raise InputError(source, f"{item!r}: LO and HI must be numbers") from None
+    return check_shape_ranges(out, source)
 
 
 def age_in_years(age: float) -> float:

@@ -72,6 +72,10 @@ class DatasetConfig:
     val_fraction: float = 0.05
     max_clips: int | None = None
     """Use at most this many clips (sorted by name), for quick builds."""
+    shape_ranges: dict | None = None
+    """``{phenotype: [lo, hi]}`` for the random bodies instead of the adult ranges
+    (``Shape.random``), e.g. heavy bodies for a detector set; None: the adult ranges. A folder
+    keeps the ranges it was built with (another --shape-range needs another --out)."""
 
 
 def split_of(clip: str, seed: int = 0, test_fraction: float = 0.15, val_fraction: float = 0.05) -> str:
@@ -151,7 +155,7 @@ def _run_job(args: tuple[dict, dict, str]) -> dict:
     if job["mirrored"]:
         motion = motion.mirrored()
     scfg = SynthConfig(seconds=cfg.seconds, seed=job["seed"], imus=cfg.imus,
-                       image_format=cfg.image_format)
+                       image_format=cfg.image_format, shape_ranges=cfg.shape_ranges)
     stride = cfg.image_stride
     image_frames = range(0, motion.n_frames, stride) if stride > 0 else range(0)
 
@@ -195,6 +199,10 @@ def build_dataset(sources: list[str], out: Path, cfg: DatasetConfig) -> dict:
         raise InputError("first_body", f"must be >= 0, got {cfg.first_body}")
     if cfg.bodies_per_clip < 1:
         raise InputError("bodies_per_clip", f"must be >= 1, got {cfg.bodies_per_clip}")
+    from egovip.body.anny_model import check_shape_ranges
+
+    ranges = check_shape_ranges(cfg.shape_ranges, "--shape-range")
+    cfg = dataclasses.replace(cfg, shape_ranges={k: list(v) for k, v in ranges.items()} or None)
     unknown = sorted(set(cfg.splits) - set(SPLITS))
     if unknown or not cfg.splits:
         raise InputError("splits", f"must be some of {', '.join(SPLITS)}, "
@@ -218,6 +226,10 @@ def build_dataset(sources: list[str], out: Path, cfg: DatasetConfig) -> dict:
         if old_seed != cfg.seed:
             raise InputError(manifest, f"this folder was built with seed {old_seed}, "
                              f"not {cfg.seed}; use another --out")
+        old_ranges = old.get("config", {}).get("shape_ranges")
+        if old_ranges != cfg.shape_ranges:
+            raise InputError(manifest, f"this folder was built with shape ranges {old_ranges}, "
+                             f"not {cfg.shape_ranges}; use another --out")
         clips = {**old.get("clips", {}), **clips}
     from egovip.rig.headset import default_rig
 

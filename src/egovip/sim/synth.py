@@ -76,6 +76,9 @@ class SynthConfig:
     """Body mesh level of detail for rendering: full or low."""
     shape: dict | None = None
     """Fixed body phenotypes (gender, age, muscle, weight, height, proportions); None: random."""
+    shape_ranges: dict | None = None
+    """With ``shape`` None: ``{phenotype: (lo, hi)}`` ranges for the random body instead of
+    ``Shape.RANDOM_RANGES`` (``Shape.random``), e.g. heavy bodies; None: the adult ranges."""
     head_jitter_deg: float = 4.0
     """Amplitude of the smooth random head rotation added to the motion's head bone."""
     head_jitter_hz: float = 0.3
@@ -103,6 +106,10 @@ class SynthConfig:
             raise InputError("seconds", f"must be positive, got {self.seconds}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise InputError("seed", f"must be a non-negative integer, got {self.seed!r}")
+        if self.shape_ranges is not None:
+            from egovip.body.anny_model import check_shape_ranges
+
+            self.shape_ranges = check_shape_ranges(self.shape_ranges, "shape_ranges") or None
 
     def to_dict(self) -> dict:
         out = {}
@@ -232,7 +239,7 @@ def simulate(
     appearance_seed = int(seeds[4])
 
     body = body or BodyModel.load()
-    shape = Shape(**cfg.shape) if cfg.shape else Shape.random(rng_shape)
+    shape = Shape(**cfg.shape) if cfg.shape else Shape.random(rng_shape, cfg.shape_ranges)
     rest = body.rest(shape)
 
     m = motion.resample(cfg.fps)
