@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from egovip.cli import main
@@ -124,16 +125,19 @@ def test_compare_rejects_unknown_motions_and_methods(tmp_path):
     assert main(["compare", "--motions", "wave", "--out", str(tmp_path), "--methods", "magic"]) == 2
 
 
-def _ablate_module():
-    """benchmarks/ablate_pipeline.py, which is a script and not part of the package."""
+def _benchmark_module(name: str = "ablate_pipeline"):
+    """A script of benchmarks/ (not part of the package), imported as a module."""
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "ablate_pipeline.py"
-    spec = importlib.util.spec_from_file_location("ablate_pipeline", path)
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+_ablate_module = _benchmark_module
 
 
 def test_ablation_tool_reproduces_compare_and_its_oracle_helps(compared, tmp_path):
@@ -255,3 +259,32 @@ def test_weights_digest_names_the_file_and_card_and_refuses_a_missing_file(tmp_p
     assert weights_digest(model) == b
     with pytest.raises(InputError, match="weights file not found"):
         weights_digest(tmp_path / "missing.onnx")
+
+
+def test_paper_mix_fits_the_papers_rows_and_reweights_a_comparison(compared):
+    """benchmarks/paper_mix.py: one visibility mix reproduces all four of the paper's table-2
+    totals, each method's own mix reproduces its total here, and the re-weighted total is the
+    class means under the paper's mix."""
+    pm = _benchmark_module("paper_mix")
+    mix, resid = pm.paper_mix()
+    assert mix.sum() == pytest.approx(1.0) and np.all(mix >= 0)
+    for name, (tot, vis, occ, out) in pm.PAPER_TABLE2_CM.items():
+        assert mix @ [vis, occ, out] == pytest.approx(tot, abs=0.005), name
+        assert abs(resid[name]) < 0.005
+    report = json.loads((compared / "report.json").read_text())
+    res = pm.analyse(report, "report.json")
+    for name, r in res["methods"].items():
+        f = np.array([r["class_fraction"][c] for c in pm.CLASSES])
+        m = np.array([r["class_mean_cm"][c] for c in pm.CLASSES], float)
+        ok = np.isfinite(m) & (f > 0)
+        assert f.sum() == pytest.approx(1.0)
+        assert f[ok] @ m[ok] == pytest.approx(r["total_cm"], rel=1e-6), name
+        w = np.where(np.isfinite(m), mix, 0.0)
+        assert r["total_with_paper_mix_cm"] == pytest.approx(
+            (w / w.sum()) @ np.nan_to_num(m), rel=1e-9)
+        for joint in ("knee", "ankle"):
+            assert 0.0 <= r["legs"][joint]["visible_fraction"] <= 1.0
+    assert res["methods"]["ours"]["legs"]["knee"]["paper_visible_fraction"] == pytest.approx(
+        (5.40 - 5.32) / (5.56 - 5.32))
+    with pytest.raises(InputError, match="methods"):
+        pm.analyse({"clips": []}, "x.json")
