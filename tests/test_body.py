@@ -438,6 +438,7 @@ def test_shape_ranges_narrow_the_random_bodies_and_bad_ranges_are_one_line():
     assert Shape.random(np.random.default_rng(3), {}) == Shape.random(np.random.default_rng(3))
     for bad, message in [(["weight"], "NAME=LO:HI"), (["weight=a:b"], "numbers"),
                          (["waist=0.1:0.2"], "unknown phenotype 'waist'"),
-                         (["weight=0.9:0.8"], "lo <= hi"), (["weight=0.5:1.5"], "lo <= hi")]:
+                         (["weight=0.9:0.8"], "lo <= hi"), (["weight=0.5:1.5"], "lo <= hi"),
+                         (["weight=0.1:0.2", "weight=0.3:0.4"], "weight is given twice")]:
         with pytest.raises(InputError, match=message):
             parse_shape_ranges(bad)

@@ -300,6 +300,8 @@ def parse_shape_ranges(items: Sequence[str] | None, source: str = "--shape-range
         lo, colon, hi = rest.partition(":")
         if not eq or not colon:
             raise InputError(source, f"{item!r}: expected NAME=LO:HI, e.g. weight=0.75:0.9")
+        if name.strip() in out:
+            raise InputError(source, f"{name.strip()} is given twice")
         try:
             out[name.strip()] = (float(lo), float(hi))
         except ValueError:
