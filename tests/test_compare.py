@@ -125,6 +125,25 @@ def test_compare_rejects_unknown_motions_and_methods(tmp_path):
     assert main(["compare", "--motions", "wave", "--out", str(tmp_path), "--methods", "magic"]) == 2
 
 
+def test_a_kept_capture_of_another_body_is_refused_before_anything_is_rewritten(tmp_path):
+    """``egovip compare`` reuses the captures in its output folder; one made with another
+    seed or other shape ranges would be another body, so the run stops in one line and the
+    folder's compare.json stays as it was."""
+    from egovip.compare import CompareConfig, run_compare
+
+    cap = tmp_path / "captures" / "walk"
+    cap.mkdir(parents=True)
+    (tmp_path / "compare.json").write_text('{"kept": true}')
+    for made, cfg in [({"seed": 5}, {"seed": 0}),
+                      ({"seed": 0, "shape_ranges": {"weight": [0.8, 0.9]}}, {"seed": 0}),
+                      ({"seed": 0}, {"seed": 0, "shape_ranges": {"weight": (0.8, 0.9)}})]:
+        (cap / "capture.json").write_text(json.dumps({"source": {"config": made}}))
+        with pytest.raises(InputError, match=r"was made with seed .* use another --out"):
+            run_compare(CompareConfig(motions=("walk",), out=str(tmp_path), methods=("ours",),
+                                      **cfg))
+        assert json.loads((tmp_path / "compare.json").read_text()) == {"kept": True}
+
+
 def _benchmark_module(name: str = "ablate_pipeline"):
     """A script of benchmarks/ (not part of the package), imported as a module."""
     import importlib.util

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egovip.errors import InputError
+from egovip.errors import InputError, load_json
 from egovip.evaluate import (
     BONE_GROUPS,
     CLASSES,
@@ -111,6 +111,21 @@ def expand_motions(items) -> list[str]:
 def _clip_name(motion: str) -> str:
     p = Path(motion)
     return p.stem if p.suffix else motion
+
+
+def _check_kept_capture(folder: Path, cfg: CompareConfig, index: int) -> None:
+    """A capture already in the output folder is reused only if it was made with this
+    comparison's body seed and shape ranges; otherwise InputError (one line), since its body
+    would silently not be the one asked for."""
+    from egovip.body.anny_model import check_shape_ranges
+
+    doc = load_json(folder / "capture.json", "capture.json")
+    src = doc.get("source", {}) if isinstance(doc, dict) else {}
+    made = src.get("config", {}) if isinstance(src, dict) else {}
+    seed, ranges = made.get("seed"), check_shape_ranges(made.get("shape_ranges"), str(folder))
+    if seed != cfg.seed + index or ranges != (cfg.shape_ranges or {}):
+        raise InputError(folder, f"was made with seed {seed} and shape ranges {ranges or None}, "
+                         f"not seed {cfg.seed + index} and {cfg.shape_ranges}; use another --out")
 
 
 def _make_capture(motion: str, folder: Path, cfg: CompareConfig, index: int) -> Path:
@@ -207,12 +222,15 @@ def run_compare(cfg: CompareConfig) -> dict:
     from egovip.pipeline import load_result, save_result
 
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "compare.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
     motions = expand_motions(cfg.motions)
     names = [_clip_name(m) for m in motions]
     if len(set(names)) != len(names):
         raise InputError("--motions", "two motions have the same name")
+    for i, name in enumerate(names):  # before anything in the folder is rewritten
+        if (out / "captures" / name / "capture.json").exists():
+            _check_kept_capture(out / "captures" / name, cfg, i)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
     clips: list[ClipRun] = []
     for i, (motion, name) in enumerate(tqdm(list(zip(motions, names, strict=True)),
                                             desc="captures", unit="clip")):
