@@ -771,7 +771,7 @@ def test_a_still_lower_leg_has_its_tilt_from_the_first_frames():
                          for t in range(20)])
 
     on = run(ImuCalibConfig(), 30.0)
-    off = run(ImuCalibConfig(still_weight=0.0), 30.0)
+    off = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=0), 30.0)
     no_fps = run(ImuCalibConfig(), None)
     n = ImuCalibConfig().gravity_min_samples
     assert on[0, 0] > 15 and np.all(on[1:, 0] < 1.0)  # frame 0 has no turn rate yet
@@ -783,7 +783,7 @@ def test_a_still_lower_leg_has_its_tilt_from_the_first_frames():
     R_I[:, leg] = np.einsum("ji,tjk->tik", R_W, Rz)
     acc[:, leg] = np.einsum("tji,j->ti", Rz, [0.0, 0.0, 9.81])
     turning = run(ImuCalibConfig(), 30.0)
-    turning_off = run(ImuCalibConfig(still_weight=0.0), 30.0)
+    turning_off = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=0), 30.0)
     np.testing.assert_allclose(turning, turning_off)
     assert np.all(turning[: n - 1, 0] > 15)
 
@@ -811,6 +811,91 @@ def test_still_samples_fade_out_for_the_plain_mean():
     assert plain[-1] == pytest.approx(angle(mean_plain), abs=1e-9)
 
 
+def test_zero_velocity_intervals_give_gravity_exactly_mid_swing():
+    """ImuCalibConfig.zupt_min_samples: a foot's sensor (offset R^W tilted 20 degrees) stands,
+    swings forward to 3 m/s and back to rest, stands again, then is caught half-way through
+    the next swing. The world acceleration between the two stances integrates to zero, so
+    the interval's mean specific force is gravity to rounding, while the running mean of
+    every sample carries the half swing's 3 m/s (about 8 degrees); with zupt off, or before
+    the interval holds ``zupt_min_samples`` samples, the running mean is what is used."""
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuOffsetCalibrator
+
+    fps = 30.0
+    R_W = geo.rotvec_to_matrix(np.array([np.radians(20.0), 0.0, 0.0]))
+    up = R_W.T @ [0.0, 0.0, 1.0]  # the true gravity pair direction in the sensor's frame
+    swing = 3.0 * np.sin(np.pi * np.arange(1, 31) / 30) ** 2  # forward speed, m/s
+    v = np.concatenate([np.zeros(10), swing, np.zeros(10), swing[:15]])
+    still = np.concatenate([np.ones(10, bool), np.zeros(30, bool), np.ones(10, bool),
+                            np.zeros(15, bool)])
+    a = np.diff(np.concatenate([[0.0], v])) * fps  # telescopes: sum a / fps = v(end) - v(0)
+    f_global = np.array([R_W.T @ [ak, 0.0, 9.81] for ak in a])
+
+    def angle(d):  # NaN before the gravity pair starts (gravity_min_samples)
+        return np.nan if d is None else np.degrees(np.arccos(np.clip(d @ up, -1.0, 1.0)))
+
+    def run(cfg):
+        c = ImuOffsetCalibrator(cfg)
+        errs = []
+        for f, s_ in zip(f_global, still):
+            c.add_gravity(f, still=bool(s_))
+            errs.append(angle(c.gravity_direction))
+        return np.array(errs), c
+
+    on, c = run(ImuCalibConfig(still_weight=0.0))
+    off, c_off = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=0))
+    assert on[-1] < 1e-4 and off[-1] > 5.0  # mid-swing: exact against the half swing's bias
+    np.testing.assert_allclose(on[:40], off[:40])  # no closed interval of 10 samples yet
+    assert np.all(on[40:] < 1e-4)  # from the first still sample after the swing on
+    # the R^W solve takes it (against the prior's pull toward the nominal mount)
+    tilt = [np.degrees(np.arccos(np.clip(x.R_W[2] @ R_W[2], -1, 1))) for x in (c, c_off)]
+    assert tilt[0] < 1.0 and tilt[1] > 5.0
+    long_enough, _ = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=50))
+    np.testing.assert_allclose(long_enough, off)  # the longest interval: 49 samples
+    with pytest.raises(InputError, match="zupt_min_samples"):
+        ImuCalibConfig(zupt_min_samples=-1)
+
+
+def test_a_single_slow_frame_in_mid_swing_is_not_a_zero_velocity_instant():
+    """ImuCalibration's zero-velocity test (``zupt_frames``): a shin swings forward at up to
+    3 m/s, turning 6 rad/s, except for one frame at the peak of its speed where it turns
+    slowly with no acceleration (|f| = g): the still start's test passes there. Taken as a
+    zero-velocity instant (``zupt_frames=1``) it ends an interval whose velocity change is
+    3 m/s, and the gravity pair is degrees off in the next swing; with the shipped 3 frames
+    in a row only the stances end intervals, and the pair is exact."""
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
+    from egovip.rig.headset import default_rig
+
+    fps = 30.0
+    rig = default_rig(imus=4)
+    leg = [m.bone for m in rig.imus].index("l_lower_leg")
+    R_W = geo.rotvec_to_matrix(np.array([0.0, np.radians(15.0), 0.0]))
+    swing = 3.0 * np.sin(np.pi * np.arange(1, 31) / 30) ** 2
+    v = np.concatenate([np.zeros(10), swing, np.zeros(10), swing])
+    a = np.diff(np.concatenate([[0.0], v])) * fps
+    turn = np.concatenate([np.zeros(10), np.full(30, 0.2), np.zeros(10), np.full(30, 0.2)])
+    turn[[24, 64]] = 0.01  # the slow frame at each swing's peak speed (a = 0 there)
+    theta = np.cumsum(turn)
+    T = len(v)
+    R_I = np.tile(np.eye(3), (T, 4, 1, 1))
+    acc = np.tile([0.0, 0.0, 9.81], (T, 4, 1))
+    for t in range(T):
+        R_ws = geo.rotvec_to_matrix(np.array([theta[t], 0.0, 0.0]))
+        R_I[t, leg] = R_W.T @ R_ws
+        acc[t, leg] = R_ws.T @ [a[t], 0.0, 9.81]
+    up = R_W.T @ [0.0, 0.0, 1.0]
+
+    def error_at(t_end, **kw):
+        calib = ImuCalibration(rig.imus, ImuCalibConfig(**kw), fps=fps)
+        for t in range(t_end + 1):
+            calib.step(R_I[t], acc=acc[t])
+        g = calib.calibrators[leg].gravity_direction
+        return np.degrees(np.arccos(np.clip(g @ up, -1.0, 1.0)))
+
+    assert error_at(70) < 1e-3  # the last instant: the second stance (frames 40-49)
+    assert error_at(70, zupt_frames=1) > 3.0  # ... or the slow frame at 64
+    assert error_at(70, zupt_min_samples=0) > 3.0  # the running mean, 2/3 through a swing
+
+
 def test_still_settings_and_state_round_trip(tmp_path):
     from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration, ImuOffsetCalibrator
     from egovip.rig.headset import default_rig
@@ -823,16 +908,23 @@ def test_still_settings_and_state_round_trip(tmp_path):
     with pytest.raises(InputError, match="fps"):
         ImuCalibration(default_rig(imus=4).imus, fps=0.0)
     c = ImuOffsetCalibrator(ImuCalibConfig(k=8))
-    for k in range(6):
-        c.add_gravity(np.array([0.3, 0.0, 9.8]), still=k % 2 == 0)
+    for k in range(26):
+        c.add_gravity(np.array([0.3 * (k % 3), 0.0, 9.8]), still=k % 12 == 0)
+    assert c._z_closed_n == 24  # a closed zero-velocity interval, and an open one after it
     state = c.state_dict()
     d = ImuOffsetCalibrator(ImuCalibConfig(k=8))
     d.load_state_dict(state)
     np.testing.assert_array_equal(d.gravity_direction, c.gravity_direction)
-    old = {k: v for k, v in state.items() if k not in ("gs_sum", "gs_n")}  # an older file
+    for k in range(26, 40):  # both continue alike
+        for x in (c, d):
+            x.add_gravity(np.array([0.3 * (k % 3), 0.1, 9.8]), still=k % 12 == 0)
+    np.testing.assert_array_equal(d.gravity_direction, c.gravity_direction)
+    old = {k: v for k, v in state.items()  # an older file
+           if k not in ("gs_sum", "gs_n", "z_sum", "z_n", "z_closed", "z_closed_n")}
     e = ImuOffsetCalibrator(ImuCalibConfig(k=8))
     e.load_state_dict(old)
     assert e._gs_n == 0 and np.all(e._gs_sum == 0)
+    assert e._z_n == -1 and e._z_closed_n == 0 and np.all(e._z_closed == 0)
 
 
 def test_stillness_test_counts_frames_in_a_row_per_sensor():

@@ -124,6 +124,27 @@ class ImuCalibConfig:
     passes the tests may still carry a horizontal acceleration (2 m/s^2 sideways changes
     ``|f|`` by 0.2 but its direction by 12 degrees), a bias that the plain mean, unbiased over
     time, does not have once it is long enough."""
+    zupt_min_samples: int = 30
+    """egovip addition (0: off, as before session 21): zero-velocity intervals. Between two
+    instants at which a sensor is at rest the world acceleration integrates to zero, so the
+    sum of ``R^I acc`` from the first such instant to the last is ``(R^W)^T g T`` exactly,
+    whatever the motion in between (the zero-velocity update of foot-mounted inertial
+    navigation). Once that interval holds this many samples the gravity pair is its
+    direction instead of the running mean, whose bias is the velocity change since the first
+    sample over the time (a walk's swinging ankle: 3 m/s after 3 s is 6 degrees). Only the
+    ``still_bones`` sensors have such instants (a planted foot's sensor is at rest in the
+    world; a still wrist may be moving with the body), found by their own, stricter test
+    (``zupt_*``): the still start's single frame also passes now and then in mid-swing, where
+    a shin turning slowly with ``|f|`` near g moves at metres a second (up to 5.7 m/s on the
+    comparison captures; 0.8 with 3 frames in a row). The interval must be long (30 samples,
+    1 s at 30 fps) because an endpoint's velocity error is divided by it:
+    ``atan(dv / (g T))``, 0.8 m/s over 1 s is 4.7 degrees."""
+    zupt_rate_rad_s: float = 1.0
+    """Turn rate below which a ``still_bones`` sensor may be at a zero-velocity instant."""
+    zupt_acc_m_s2: float = 1.0
+    """Largest ``| |f| - g |`` at a zero-velocity instant."""
+    zupt_frames: int = 3
+    """Frames in a row both zero-velocity tests must pass."""
     still_bones: tuple[str, ...] = ("l_lower_leg", "r_lower_leg")
     """Bones whose sensors get the stillness weight: the lower leg of a planted foot is
     quasi-static; a thigh moves with the pelvis through the stance, and an arm slow at the end
@@ -145,12 +166,17 @@ class ImuCalibConfig:
             raise InputError("ImuCalibConfig", f"nn must be 'brute' or 'kdtree', got {self.nn!r}")
         if not 0.0 < self.decay <= 1.0:
             raise InputError("ImuCalibConfig", f"decay must be in (0, 1], got {self.decay}")
-        for name in ("still_weight", "still_rate_rad_s", "still_acc_m_s2"):
+        for name in ("still_weight", "still_rate_rad_s", "still_acc_m_s2", "zupt_rate_rad_s",
+                     "zupt_acc_m_s2"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
                                            and v >= 0):
                 raise InputError(f"ImuCalibConfig.{name}", f"must be a number >= 0, got {v!r}")
-        for name in ("still_frames", "still_fade_samples"):
+        v = self.zupt_min_samples
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise InputError("ImuCalibConfig.zupt_min_samples",
+                             f"must be an integer >= 0, got {v!r}")
+        for name in ("still_frames", "still_fade_samples", "zupt_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"ImuCalibConfig.{name}", f"must be an integer >= 1, got {v!r}")
@@ -202,6 +228,10 @@ class ImuOffsetCalibrator:
         self._g_n = 0
         self._gs_sum = np.zeros(3)  # the still samples' part (ImuCalibConfig.still_weight)
         self._gs_n = 0
+        self._z_sum = np.zeros(3)  # sum of R^I acc since the first still sample (zupt)
+        self._z_n = -1  # samples in it; -1: no still sample yet
+        self._z_closed = np.zeros(3)  # ... up to the last still sample
+        self._z_closed_n = 0
         self._B_hinge = np.zeros((3, 3))
         self._hinge_w = 0.0
         self._dirty = False
@@ -209,10 +239,14 @@ class ImuOffsetCalibrator:
         self._spread: float | None = None
 
     # -- state ----------------------------------------------------------------------------
-    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge", "_gs_sum")
-    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n")
-    #: state added after files were written: zero when a file has none
-    _OPTIONAL: ClassVar[dict] = {"_gs_sum": (0.0, 0.0, 0.0), "_gs_n": 0}
+    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge", "_gs_sum", "_z_sum",
+               "_z_closed")
+    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n", "_z_n",
+                "_z_closed_n")
+    #: state added after files were written: zero (no still sample yet) when a file has none
+    _OPTIONAL: ClassVar[dict] = {"_gs_sum": (0.0, 0.0, 0.0), "_gs_n": 0,
+                                 "_z_sum": (0.0, 0.0, 0.0), "_z_n": -1,
+                                 "_z_closed": (0.0, 0.0, 0.0), "_z_closed_n": 0}
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything algorithm 1 has learnt (clusters, gravity and hinge sums, the offset), as
@@ -226,7 +260,8 @@ class ImuOffsetCalibrator:
     def load_state_dict(self, state: dict, source: str = "calibration state") -> None:
         k = self.config.k
         shapes = {"_x": (k, 6), "_w": (k,), "_D": (k, k), "_R_W": (3, 3), "_H": (3, 3),
-                  "_g_sum": (3,), "_B_hinge": (3, 3), "_gs_sum": (3,)}
+                  "_g_sum": (3,), "_B_hinge": (3, 3), "_gs_sum": (3,), "_z_sum": (3,),
+                  "_z_closed": (3,)}
         state = {**{a.lstrip("_"): v for a, v in self._OPTIONAL.items()}, **state}
         try:
             arrays = {a: np.array(state[a.lstrip("_")], dtype=float) for a in self._ARRAYS}
@@ -246,7 +281,7 @@ class ImuOffsetCalibrator:
             raise InputError(source, f"cluster count {scalars['_n']} is not in [0, {k}]")
         for a, v in arrays.items():
             setattr(self, a, v)
-        for a in ("_n", "_g_n", "_gs_n", "n_samples", "n_merged"):
+        for a in ("_n", "_g_n", "_gs_n", "n_samples", "n_merged", "_z_n", "_z_closed_n"):
             setattr(self, a, int(scalars[a]))
         self._hinge_w = float(scalars["_hinge_w"])
         n = self._n
@@ -370,10 +405,14 @@ class ImuOffsetCalibrator:
         self._dirty = True  # R^W is re-solved when next read
         return merged
 
-    def add_gravity(self, f_global: np.ndarray, still: bool = False) -> None:
+    def add_gravity(self, f_global: np.ndarray, still: bool = False,
+                    zero_velocity: bool | None = None) -> None:
         """Add one accelerometer sample: the specific force in the sensor's global frame,
         ``R^I acc`` (m/s^2); its running mean is the pair of ``gravity_weight``. A ``still``
-        sample also goes into the still samples' sum (``gravity_direction``)."""
+        sample also goes into the still samples' sum (``gravity_direction``); a
+        ``zero_velocity`` one (default: ``still``) ends a zero-velocity interval
+        (``zupt_min_samples``)."""
+        zero_velocity = still if zero_velocity is None else zero_velocity
         f = np.asarray(f_global, dtype=float)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
             raise InputError("ImuOffsetCalibrator", f"acceleration must be a finite 3-vector, got {f}")
@@ -384,6 +423,16 @@ class ImuOffsetCalibrator:
         if still:
             self._gs_sum += f
             self._gs_n += 1
+        if self.config.zupt_min_samples > 0 and (zero_velocity or self._z_n >= 0):
+            if self._z_n < 0:  # the first zero-velocity instant: the interval starts here
+                self._z_n = 0
+            else:
+                self._z_sum += f
+                self._z_n += 1
+                if zero_velocity:  # closes the interval: v(now) - v(first) = 0
+                    self._z_closed = self._z_sum.copy()
+                    self._z_closed_n = self._z_n
+                    self._dirty = True
         if self._gravity_count() >= self.config.gravity_min_samples:
             self._dirty = True
 
@@ -419,6 +468,11 @@ class ImuOffsetCalibrator:
         ``gravity_min_samples``). The still samples (``still_weight``) count ``1 +
         still_weight`` times at first; their extra weight fades out as the plain mean, which
         converges to gravity over any bounded motion, gathers ``still_fade_samples``."""
+        zm = self.config.zupt_min_samples
+        if zm > 0 and self._z_closed_n >= zm:
+            n = np.linalg.norm(self._z_closed)
+            if n > 0:
+                return self._z_closed / n
         if self._gravity_count() < self.config.gravity_min_samples:
             return None
         g = self._g_sum + self._still_share() * self._gs_sum
@@ -567,12 +621,16 @@ class ImuCalibration:
                                          cfg.still_frames)
                            if fps is not None and cfg.still_weight > 0 and self._still_ok.any()
                            else None)
+        self._zupt = (StillnessTest(fps, cfg.zupt_rate_rad_s, cfg.zupt_acc_m_s2, cfg.zupt_frames)
+                      if fps is not None and cfg.zupt_min_samples > 0 and self._still_ok.any()
+                      else None)
 
     def reset(self) -> None:
         for c in self.calibrators:
             c.reset()
-        if self._stillness is not None:
-            self._stillness.reset()
+        for test in (self._stillness, self._zupt):
+            if test is not None:
+                test.reset()
 
     def save(self, path: str | Path) -> Path:
         """Write what every sensor's calibration has learnt (``egovip reconstruct
@@ -662,10 +720,14 @@ class ImuCalibration:
             f_global = np.einsum("sij,sj->si", R_I, a)
             still = (self._stillness.step(R_I, a) & self._still_ok
                      if self._stillness is not None else np.zeros(S, bool))
+            zero_v = (self._zupt.step(R_I, a) & self._still_ok
+                      if self._zupt is not None else np.zeros(S, bool))
             for i, c in enumerate(self.calibrators):
-                c.add_gravity(f_global[i], bool(still[i]))
-        elif self._stillness is not None:
-            self._stillness.step(R_I, None)  # keeps the turn rate to the next frame
+                c.add_gravity(f_global[i], bool(still[i]), bool(zero_v[i]))
+        else:
+            for test in (self._stillness, self._zupt):
+                if test is not None:
+                    test.step(R_I, None)  # keeps the turn rate to the next frame
         hw = self.config.hinge_weight
         if root_rot is not None and hw > 0 and self._hinge.any():
             Rr = np.asarray(root_rot, dtype=float)
