@@ -307,3 +307,32 @@ def test_paper_mix_fits_the_papers_rows_and_reweights_a_comparison(compared):
         (5.40 - 5.32) / (5.56 - 5.32))
     with pytest.raises(InputError, match="methods"):
         pm.analyse({"clips": []}, "x.json")
+
+
+def test_startup_table_matches_the_report_and_splits_it_by_frame(compared):
+    """benchmarks/startup.py: from frame 0 the figures are compare's own report.json (another
+    code path: summarize); the bins' frame-weighted means add up to it; the frames from S on
+    are the last bin; starts past every capture and missing results are one-line errors."""
+    su = _benchmark_module("startup")
+    report = json.loads((compared / "report.json").read_text())
+    for method, r in report["methods"].items():
+        t = su.startup_table(su.load_errors(compared, method), [0, 10])
+        first = t["from_frame"][0]
+        assert first["position_cm"] == pytest.approx(r["position_cm"]["total"]["mean"], rel=1e-9)
+        assert first["frames"] == 2 * 30  # two 1 s clips at 30 fps
+        if r["position_cm"]["total"]["missing"] == 0:
+            b0, b1 = t["bins"]["0-10"], t["bins"]["10-end"]
+            assert b0["frames"] + b1["frames"] == first["frames"]
+            mixed = (b0["frames"] * b0["position_cm"] + b1["frames"] * b1["position_cm"]) \
+                / first["frames"]
+            assert mixed == pytest.approx(first["position_cm"], rel=1e-9)
+            assert b1 == t["from_frame"][10]
+        shares = [first[f"{c}_share"] for c in su.CLASSES]
+        assert sum(shares) == pytest.approx(1.0)
+    errors = su.load_errors(compared, "ours")
+    with pytest.raises(InputError, match="past every capture"):
+        su.startup_table(errors, [0, 30])
+    with pytest.raises(InputError, match="increasing"):
+        su.startup_table(errors, [10, 5])
+    with pytest.raises(InputError, match="no nope result"):
+        su.load_errors(compared, "nope")
