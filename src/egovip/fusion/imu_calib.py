@@ -228,9 +228,9 @@ class ImuOffsetCalibrator:
         self._g_n = 0
         self._gs_sum = np.zeros(3)  # the still samples' part (ImuCalibConfig.still_weight)
         self._gs_n = 0
-        self._z_sum = np.zeros(3)  # sum of R^I acc since the first still sample (zupt)
-        self._z_n = -1  # samples in it; -1: no still sample yet
-        self._z_closed = np.zeros(3)  # ... up to the last still sample
+        self._z_sum = np.zeros(3)  # sum of R^I acc since the first zero-velocity instant
+        self._z_n = -1  # samples in it; -1: no zero-velocity instant yet
+        self._z_closed = np.zeros(3)  # ... up to the last such instant (zupt_min_samples)
         self._z_closed_n = 0
         self._B_hinge = np.zeros((3, 3))
         self._hinge_w = 0.0
@@ -243,7 +243,7 @@ class ImuOffsetCalibrator:
                "_z_closed")
     _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n", "_z_n",
                 "_z_closed_n")
-    #: state added after files were written: zero (no still sample yet) when a file has none
+    #: state added after files were written: a file without it starts them afresh
     _OPTIONAL: ClassVar[dict] = {"_gs_sum": (0.0, 0.0, 0.0), "_gs_n": 0,
                                  "_z_sum": (0.0, 0.0, 0.0), "_z_n": -1,
                                  "_z_closed": (0.0, 0.0, 0.0), "_z_closed_n": 0}
@@ -467,7 +467,8 @@ class ImuOffsetCalibrator:
         """The mean specific-force direction in the sensor's global frame (None before
         ``gravity_min_samples``). The still samples (``still_weight``) count ``1 +
         still_weight`` times at first; their extra weight fades out as the plain mean, which
-        converges to gravity over any bounded motion, gathers ``still_fade_samples``."""
+        converges to gravity over any bounded motion, gathers ``still_fade_samples``. Once a
+        zero-velocity interval of ``zupt_min_samples`` is closed, its direction instead."""
         zm = self.config.zupt_min_samples
         if zm > 0 and self._z_closed_n >= zm:
             n = np.linalg.norm(self._z_closed)
