@@ -849,6 +849,14 @@ def test_zero_velocity_intervals_give_gravity_exactly_mid_swing():
     # the R^W solve takes it (against the prior's pull toward the nominal mount)
     tilt = [np.degrees(np.arccos(np.clip(x.R_W[2] @ R_W[2], -1, 1))) for x in (c, c_off)]
     assert tilt[0] < 1.0 and tilt[1] > 5.0
+    # saved mid-swing and loaded for a next capture that starts at rest: the swing's open
+    # interval is not continued (the motion between the captures is unseen), so the next
+    # capture's intervals add to the closed one exactly
+    d = ImuOffsetCalibrator(ImuCalibConfig(still_weight=0.0))
+    d.load_state_dict(c.state_dict())
+    for f, s_ in zip(f_global[:50], still[:50]):
+        d.add_gravity(f, still=bool(s_))
+    assert angle(d.gravity_direction) < 1e-4 and d._z_closed_n == 49 + 49
     long_enough, _ = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=50))
     np.testing.assert_allclose(long_enough, off)  # the longest interval: 49 samples
     with pytest.raises(InputError, match="zupt_min_samples"):
@@ -910,21 +918,19 @@ def test_still_settings_and_state_round_trip(tmp_path):
     c = ImuOffsetCalibrator(ImuCalibConfig(k=8))
     for k in range(26):
         c.add_gravity(np.array([0.3 * (k % 3), 0.0, 9.8]), still=k % 12 == 0)
-    assert c._z_closed_n == 24  # a closed zero-velocity interval, and an open one after it
+    assert c._z_closed_n == 24 and c._z_open_n == 1  # two closed intervals, one open
     state = c.state_dict()
     d = ImuOffsetCalibrator(ImuCalibConfig(k=8))
     d.load_state_dict(state)
     np.testing.assert_array_equal(d.gravity_direction, c.gravity_direction)
-    for k in range(26, 40):  # both continue alike
-        for x in (c, d):
-            x.add_gravity(np.array([0.3 * (k % 3), 0.1, 9.8]), still=k % 12 == 0)
-    np.testing.assert_array_equal(d.gravity_direction, c.gravity_direction)
+    np.testing.assert_array_equal(d._z_closed, c._z_closed)
+    assert d._z_open_n == -1  # the open interval is not continued across a gap
     old = {k: v for k, v in state.items()  # an older file
-           if k not in ("gs_sum", "gs_n", "z_sum", "z_n", "z_closed", "z_closed_n")}
+           if k not in ("gs_sum", "gs_n", "z_closed", "z_closed_n")}
     e = ImuOffsetCalibrator(ImuCalibConfig(k=8))
     e.load_state_dict(old)
     assert e._gs_n == 0 and np.all(e._gs_sum == 0)
-    assert e._z_n == -1 and e._z_closed_n == 0 and np.all(e._z_closed == 0)
+    assert e._z_open_n == -1 and e._z_closed_n == 0 and np.all(e._z_closed == 0)
 
 
 def test_stillness_test_counts_frames_in_a_row_per_sensor():

@@ -228,9 +228,9 @@ class ImuOffsetCalibrator:
         self._g_n = 0
         self._gs_sum = np.zeros(3)  # the still samples' part (ImuCalibConfig.still_weight)
         self._gs_n = 0
-        self._z_sum = np.zeros(3)  # sum of R^I acc since the first zero-velocity instant
-        self._z_n = -1  # samples in it; -1: no zero-velocity instant yet
-        self._z_closed = np.zeros(3)  # ... up to the last such instant (zupt_min_samples)
+        self._z_open = np.zeros(3)  # sum of R^I acc since the last zero-velocity instant
+        self._z_open_n = -1  # samples in it; -1: no instant yet (this capture or since a load)
+        self._z_closed = np.zeros(3)  # sum over the closed intervals (zupt_min_samples)
         self._z_closed_n = 0
         self._B_hinge = np.zeros((3, 3))
         self._hinge_w = 0.0
@@ -239,18 +239,17 @@ class ImuOffsetCalibrator:
         self._spread: float | None = None
 
     # -- state ----------------------------------------------------------------------------
-    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge", "_gs_sum", "_z_sum",
-               "_z_closed")
-    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n", "_z_n",
-                "_z_closed_n")
+    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge", "_gs_sum", "_z_closed")
+    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n", "_z_closed_n")
     #: state added after files were written: a file without it starts them afresh
     _OPTIONAL: ClassVar[dict] = {"_gs_sum": (0.0, 0.0, 0.0), "_gs_n": 0,
-                                 "_z_sum": (0.0, 0.0, 0.0), "_z_n": -1,
                                  "_z_closed": (0.0, 0.0, 0.0), "_z_closed_n": 0}
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything algorithm 1 has learnt (clusters, gravity and hinge sums, the offset), as
-        arrays: ``load_state_dict`` continues exactly where this left off."""
+        arrays: ``load_state_dict`` continues where this left off. Not kept: the open
+        zero-velocity interval (``zupt_min_samples``), which a later capture cannot continue:
+        the motion between the two is not seen, so its velocity change is unknown."""
         if self._dirty:
             self._solve()
         out = {k.lstrip("_"): np.array(getattr(self, k)) for k in self._ARRAYS}
@@ -260,8 +259,7 @@ class ImuOffsetCalibrator:
     def load_state_dict(self, state: dict, source: str = "calibration state") -> None:
         k = self.config.k
         shapes = {"_x": (k, 6), "_w": (k,), "_D": (k, k), "_R_W": (3, 3), "_H": (3, 3),
-                  "_g_sum": (3,), "_B_hinge": (3, 3), "_gs_sum": (3,), "_z_sum": (3,),
-                  "_z_closed": (3,)}
+                  "_g_sum": (3,), "_B_hinge": (3, 3), "_gs_sum": (3,), "_z_closed": (3,)}
         state = {**{a.lstrip("_"): v for a, v in self._OPTIONAL.items()}, **state}
         try:
             arrays = {a: np.array(state[a.lstrip("_")], dtype=float) for a in self._ARRAYS}
@@ -281,8 +279,9 @@ class ImuOffsetCalibrator:
             raise InputError(source, f"cluster count {scalars['_n']} is not in [0, {k}]")
         for a, v in arrays.items():
             setattr(self, a, v)
-        for a in ("_n", "_g_n", "_gs_n", "n_samples", "n_merged", "_z_n", "_z_closed_n"):
+        for a in ("_n", "_g_n", "_gs_n", "n_samples", "n_merged", "_z_closed_n"):
             setattr(self, a, int(scalars[a]))
+        self._z_open, self._z_open_n = np.zeros(3), -1  # the next interval starts afresh
         self._hinge_w = float(scalars["_hinge_w"])
         n = self._n
         self._tree = cKDTree(self._x[:n]) if self.config.nn == "kdtree" and n else None
@@ -423,16 +422,17 @@ class ImuOffsetCalibrator:
         if still:
             self._gs_sum += f
             self._gs_n += 1
-        if self.config.zupt_min_samples > 0 and (zero_velocity or self._z_n >= 0):
-            if self._z_n < 0:  # the first zero-velocity instant: the interval starts here
-                self._z_n = 0
-            else:
-                self._z_sum += f
-                self._z_n += 1
-                if zero_velocity:  # closes the interval: v(now) - v(first) = 0
-                    self._z_closed = self._z_sum.copy()
-                    self._z_closed_n = self._z_n
+        if self.config.zupt_min_samples > 0:
+            if self._z_open_n >= 0:  # inside an interval
+                self._z_open += f
+                self._z_open_n += 1
+                if zero_velocity:  # closes it: v(now) - v(last instant) = 0
+                    self._z_closed = self._z_closed + self._z_open
+                    self._z_closed_n += self._z_open_n
+                    self._z_open, self._z_open_n = np.zeros(3), 0  # and starts the next
                     self._dirty = True
+            elif zero_velocity:  # the first instant: an interval starts here
+                self._z_open, self._z_open_n = np.zeros(3), 0
         if self._gravity_count() >= self.config.gravity_min_samples:
             self._dirty = True
 
