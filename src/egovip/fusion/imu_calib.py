@@ -133,18 +133,16 @@ class ImuCalibConfig:
     direction instead of the running mean, whose bias is the velocity change since the first
     sample over the time (a walk's swinging ankle: 3 m/s after 3 s is 6 degrees). Only the
     ``still_bones`` sensors have such instants (a planted foot's sensor is at rest in the
-    world; a still wrist may be moving with the body), found by their own, stricter test
-    (``zupt_*``): the still start's single frame also passes now and then in mid-swing, where
-    a shin turning slowly with ``|f|`` near g moves at metres a second (up to 5.7 m/s on the
-    comparison captures; 0.8 with 3 frames in a row). The interval must be long (30 samples,
-    1 s at 30 fps) because an endpoint's velocity error is divided by it:
-    ``atan(dv / (g T))``, 0.8 m/s over 1 s is 4.7 degrees."""
-    zupt_rate_rad_s: float = 1.0
-    """Turn rate below which a ``still_bones`` sensor may be at a zero-velocity instant."""
-    zupt_acc_m_s2: float = 1.0
-    """Largest ``| |f| - g |`` at a zero-velocity instant."""
+    world; a still wrist may be moving with the body). An instant is the still start's test
+    (``still_rate_rad_s``, ``still_acc_m_s2``) passed ``zupt_frames`` frames in a row: its
+    single frame also passes now and then in mid-swing, where a shin turning slowly with
+    ``|f|`` near g moves at metres a second (up to 5.7 m/s on the comparison captures; 0.8
+    with 3 frames in a row). The interval must be long (30 samples, 1 s at 30 fps) because
+    an endpoint's velocity error is divided by it: ``atan(dv / (g T))``, 0.8 m/s over 1 s is
+    4.7 degrees."""
     zupt_frames: int = 3
-    """Frames in a row both zero-velocity tests must pass."""
+    """Frames in a row a ``still_bones`` sensor must pass the stillness test for a
+    zero-velocity instant (the same test as the still start's, one count of frames)."""
     still_bones: tuple[str, ...] = ("l_lower_leg", "r_lower_leg")
     """Bones whose sensors get the stillness weight: the lower leg of a planted foot is
     quasi-static; a thigh moves with the pelvis through the stance, and an arm slow at the end
@@ -166,8 +164,7 @@ class ImuCalibConfig:
             raise InputError("ImuCalibConfig", f"nn must be 'brute' or 'kdtree', got {self.nn!r}")
         if not 0.0 < self.decay <= 1.0:
             raise InputError("ImuCalibConfig", f"decay must be in (0, 1], got {self.decay}")
-        for name in ("still_weight", "still_rate_rad_s", "still_acc_m_s2", "zupt_rate_rad_s",
-                     "zupt_acc_m_s2"):
+        for name in ("still_weight", "still_rate_rad_s", "still_acc_m_s2"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
                                            and v >= 0):
@@ -584,6 +581,11 @@ class StillnessTest:
         self._run = np.where(ok, self._run + 1, 0)
         return self._run >= self.frames
 
+    @property
+    def run(self) -> np.ndarray:
+        """(S,) frames in a row each sensor has passed, up to the last ``step``."""
+        return np.zeros(0, int) if self._run is None else self._run.copy()
+
 
 class ImuCalibration:
     """The calibration of every sensor of the rig (paper 4.4): one
@@ -618,20 +620,17 @@ class ImuCalibration:
         rest = sk.frame_from_direction(np.tile(-sk.UP, (len(b), 1)), sk.REST_TWIST_REF[b])
         self._hinge_sign = np.sign(rest[:, :, 0] @ sk.RIGHT)
         cfg = self.config
-        self._stillness = (StillnessTest(fps, cfg.still_rate_rad_s, cfg.still_acc_m_s2,
-                                         cfg.still_frames)
-                           if fps is not None and cfg.still_weight > 0 and self._still_ok.any()
-                           else None)
-        self._zupt = (StillnessTest(fps, cfg.zupt_rate_rad_s, cfg.zupt_acc_m_s2, cfg.zupt_frames)
-                      if fps is not None and cfg.zupt_min_samples > 0 and self._still_ok.any()
-                      else None)
+        # one stillness test serves the still start (still_frames in a row) and the
+        # zero-velocity instants (zupt_frames in a row)
+        self._stillness = (StillnessTest(fps, cfg.still_rate_rad_s, cfg.still_acc_m_s2, 1)
+                           if fps is not None and self._still_ok.any()
+                           and (cfg.still_weight > 0 or cfg.zupt_min_samples > 0) else None)
 
     def reset(self) -> None:
         for c in self.calibrators:
             c.reset()
-        for test in (self._stillness, self._zupt):
-            if test is not None:
-                test.reset()
+        if self._stillness is not None:
+            self._stillness.reset()
 
     def save(self, path: str | Path) -> Path:
         """Write what every sensor's calibration has learnt (``egovip reconstruct
@@ -719,16 +718,19 @@ class ImuCalibration:
             if a.shape != (S, 3) or not np.all(np.isfinite(a)):
                 raise InputError("acc", f"expected finite ({S}, 3) accelerations, got {a.shape}")
             f_global = np.einsum("sij,sj->si", R_I, a)
-            still = (self._stillness.step(R_I, a) & self._still_ok
-                     if self._stillness is not None else np.zeros(S, bool))
-            zero_v = (self._zupt.step(R_I, a) & self._still_ok
-                      if self._zupt is not None else np.zeros(S, bool))
+            cfg = self.config
+            still = zero_v = np.zeros(S, bool)
+            if self._stillness is not None:
+                self._stillness.step(R_I, a)
+                run = self._stillness.run  # frames in a row each sensor passed
+                if cfg.still_weight > 0:
+                    still = (run >= cfg.still_frames) & self._still_ok
+                if cfg.zupt_min_samples > 0:
+                    zero_v = (run >= cfg.zupt_frames) & self._still_ok
             for i, c in enumerate(self.calibrators):
                 c.add_gravity(f_global[i], bool(still[i]), bool(zero_v[i]))
-        else:
-            for test in (self._stillness, self._zupt):
-                if test is not None:
-                    test.step(R_I, None)  # keeps the turn rate to the next frame
+        elif self._stillness is not None:
+            self._stillness.step(R_I, None)  # keeps the turn rate to the next frame
         hw = self.config.hinge_weight
         if root_rot is not None and hw > 0 and self._hinge.any():
             Rr = np.asarray(root_rot, dtype=float)
