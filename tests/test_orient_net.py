@@ -652,6 +652,48 @@ def tiny_dataset(tmp_path_factory):
     return root
 
 
+def test_outside_weight_marks_the_limbs_out_of_view_and_weights_their_windows():
+    """upper_bone_outside: a limb whose elbow or wrist (knee or ankle) is outside both views;
+    sample weights scale both loss terms per window and bone; the config checks the value."""
+    vis = np.zeros((4, 2, sk.K), dtype=np.int8)  # frame 0: everything visible
+    j = sk.JOINTS.index
+    vis[1, :, j("l_wrist")] = 2                  # left wrist out of both views
+    vis[2, 0, j("r_elbow")] = 2                  # right elbow out of one view only: not outside
+    vis[2, 1, j("r_elbow")] = 1
+    vis[3, :, j("r_knee")] = 2                   # right knee out of both views
+    vis[3, :, j("l_shoulder")] = 2               # a base joint does not count
+    out = od.upper_bone_outside(vis)
+    assert out.tolist() == [[False] * 4, [True, False, False, False], [False] * 4,
+                            [False, False, False, True]]
+    torch.manual_seed(1)
+    y, y_gt = torch.randn(6, 36), torch.randn(6, 36)
+    seen = (torch.rand(6, 4) > 0.5).float()
+    base = orient_loss(y, y_gt, seen, 3.0, unseen_dir_weight=0.5)
+    assert torch.allclose(base.total, orient_loss(y, y_gt, seen, 3.0, unseen_dir_weight=0.5,
+                                                  sample_weights=torch.ones(6, 4)).total)
+    # Weight 0 on window 0: the loss equals the other windows' mean times 5/6.
+    w = torch.ones(6, 4)
+    w[0] = 0.0
+    rest = orient_loss(y[1:], y_gt[1:], seen[1:], 3.0, unseen_dir_weight=0.5)
+    got = orient_loss(y, y_gt, seen, 3.0, unseen_dir_weight=0.5, sample_weights=w)
+    assert torch.allclose(got.total, rest.total * 5 / 6, atol=1e-6)
+    # Weight 3 on one bone of one window equals that window's bone counted three times.
+    w = torch.ones(6, 4)
+    w[2, 1] = 3.0
+    got = orient_loss(y, y_gt, seen, 3.0, unseen_dir_weight=0.5, sample_weights=w)
+    one = orient_loss(y[2:3], y_gt[2:3], seen[2:3], 3.0, unseen_dir_weight=0.5,
+                      bone_weights=torch.tensor([0.0, 1.0, 0.0, 0.0]))
+    assert torch.allclose(got.total, base.total + 2 * one.total / 6, atol=1e-6)
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(InputError, match="outside_weight"):
+            OrientTrainConfig(outside_weight=bad)
+    cfg = OrientTrainConfig(outside_weight=3)
+    assert OrientTrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    old = cfg.to_dict()
+    del old["outside_weight"]  # a config written before the option
+    assert OrientTrainConfig.from_dict(old).outside_weight == 1.0
+
+
 def test_tiny_training_lowers_loss_exports_and_resumes(tmp_path, tiny_dataset):
     cfg = OrientTrainConfig(
         epochs=6, batch_size=32, lr=3e-3, warmup_steps=5, window_fraction=1.0, seed=0,
@@ -668,6 +710,17 @@ def test_tiny_training_lowers_loss_exports_and_resumes(tmp_path, tiny_dataset):
     assert "pytest tiny" in card and "Seed: 0" in card
     m = res.metrics["val"]
     assert m["windows"] == 90 and m["net"]["rot_deg"]["all"]["mean"] is not None
+    assert 0.0 <= m["outside_fraction"] <= 1.0 and set(m["net_outside_rot_deg"]) == set(
+        od.UPPER_BONES)
+    # The batches' outside flags are those of each window's last frame.
+    seqs = od.load_split(tiny_dataset, "train")
+    vis = seqs[1].visibility.copy()
+    vis[5:9, :, sk.JOINTS.index("l_wrist")] = 2  # the left wrist leaves both views
+    seqs[1] = dataclasses.replace(seqs[1], visibility=vis)
+    ds = od.OrientWindowDataset(seqs, augment=od.OrientAugmentConfig.clean())
+    flags = ds.get_batch(np.arange(len(ds))).outside.numpy().astype(bool)
+    want = np.concatenate([od.upper_bone_outside(q.visibility) for q in seqs])
+    assert np.array_equal(flags, want) and flags[:, 0].sum() >= 4
     # Resume through the command-line handler: two more epochs continue the log from epoch 7.
     args = argparse.Namespace(data=[str(tiny_dataset)], out=str(out), epochs=8, batch_size=32,
                               lr=3e-3, seed=0, max_minutes=None, no_resume=False, threads=1,

@@ -72,6 +72,7 @@ LOWER_LIMB_IDX = np.array([sk.LIMB_BONES.index(b) for b in LOWER_BONES])
 UPPER_LIMB_IDX = np.array([sk.LIMB_BONES.index(b) for b in UPPER_BONES])
 UPPER_BASE = sk.LIMB_BONE_BASE[UPPER_LIMB_IDX]
 UPPER_TIP = sk.LIMB_BONE_TIP[UPPER_LIMB_IDX]
+LOWER_TIP = sk.LIMB_BONE_TIP[LOWER_LIMB_IDX]
 #: Left/right counterpart of each of the 4 bones (the same for lower and upper).
 BONE4_MIRROR = np.array([1, 0, 3, 2])
 
@@ -129,6 +130,14 @@ def upper_bone_seen(visibility: np.ndarray) -> np.ndarray:
     (code 0) in either view (the stereo rule). ``visibility`` is (T, 2, 13) codes."""
     vis = np.any(np.asarray(visibility) == 0, axis=-2)  # (T, 13) visible in either view
     return vis[..., UPPER_TIP] & vis[..., UPPER_BASE]
+
+
+def upper_bone_outside(visibility: np.ndarray) -> np.ndarray:
+    """(T, 4) bool: the limb of each upper bone has its middle or end joint (elbow or wrist,
+    knee or ankle) outside the field of view of both cameras (code 2 in both views): the
+    frames the evaluation's outside-FoV class is made of. ``visibility`` is (T, 2, 13) codes."""
+    out = np.all(np.asarray(visibility) == 2, axis=-2)  # (T, 13) outside in both views
+    return out[..., UPPER_TIP] | out[..., LOWER_TIP]
 
 
 def encode_visual(d_root: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -578,12 +587,15 @@ class OrientAugmentConfig:
 @dataclass
 class SequenceFeatures:
     """Features of one sequence pass: x (T, 72) float32, y (T, 36) float32 targets, seen
-    (T, 4) bool (visual input given at that frame), R_world_root (T, 3, 3) the root used."""
+    (T, 4) bool (visual input given at that frame), R_world_root (T, 3, 3) the root used,
+    outside (T, 4) bool: the limb's middle or end joint (elbow or wrist, knee or ankle) is
+    outside both cameras' fields of view in the truth (``upper_bone_outside``)."""
 
     x: np.ndarray
     y: np.ndarray
     seen: np.ndarray
     R_world_root: np.ndarray
+    outside: np.ndarray | None = None
 
 
 def _small_rotations(rng: np.random.Generator, shape: tuple, std_deg: float) -> np.ndarray:
@@ -742,7 +754,7 @@ def sequence_features(
         x = np.concatenate([x, _sequence_body_cues(seq, aug, rng, R_root)], axis=1)
     y = orient_targets(R_upper, R_root)
     return SequenceFeatures(x=x.astype(np.float32), y=y.astype(np.float32), seen=seen,
-                            R_world_root=R_root)
+                            R_world_root=R_root, outside=upper_bone_outside(seq.visibility))
 
 
 def _sequence_body_cues(seq: OrientSequence, aug: OrientAugmentConfig,
@@ -775,11 +787,13 @@ def window_indices(n_frames: int, window: int = WINDOW) -> np.ndarray:
 @dataclass
 class OrientBatch:
     """A batch of windows: x (B, n, 72), y (B, 36) the last frame's target, seen (B, 4) the
-    last frame's visual input flag (the eq. 13 weights v_i)."""
+    last frame's visual input flag (the eq. 13 weights v_i), outside (B, 4) float: 1 where the
+    last frame's limb is outside the fields of view (``upper_bone_outside``)."""
 
     x: torch.Tensor
     y: torch.Tensor
     seen: torch.Tensor
+    outside: torch.Tensor | None = None
 
 
 @dataclass
@@ -827,6 +841,7 @@ class OrientWindowDataset(Dataset):
         self.x = np.concatenate([p.x for p in parts])
         self.y = np.concatenate([p.y for p in parts])
         self.seen = np.concatenate([p.seen for p in parts])
+        self.outside = np.concatenate([p.outside for p in parts])
         self.R_world_root = np.concatenate([p.R_world_root for p in parts])
 
     def __len__(self) -> int:
@@ -845,10 +860,16 @@ class OrientWindowDataset(Dataset):
                 seen[blind] = False
         return x, y, seen
 
+    def outside_at(self, indices: np.ndarray) -> np.ndarray:
+        """(B, 4) bool ``upper_bone_outside`` of the windows' last frames."""
+        return self.outside[self._idx[np.asarray(indices)][:, -1]]
+
     def get_batch(self, indices: np.ndarray) -> OrientBatch:
         x, y, seen = self.window_arrays(indices)
+        outside = self.outside_at(indices)
         return OrientBatch(torch.from_numpy(x), torch.from_numpy(y),
-                           torch.from_numpy(seen.astype(np.float32)))
+                           torch.from_numpy(seen.astype(np.float32)),
+                           torch.from_numpy(outside.astype(np.float32)))
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         b = self.get_batch(np.array([i]))

@@ -277,6 +277,7 @@ def orient_loss(
     y: torch.Tensor, y_gt: torch.Tensor, seen: torch.Tensor, dir_weight: float = 1.0,
     eps: float = 1e-6, unseen_dir_weight: float = 0.0,
     bone_weights: torch.Tensor | None = None,
+    sample_weights: torch.Tensor | None = None,
 ) -> OrientLoss:
     """Eq. 13: ``||y - y_gt||^2 + sum_i v_i acos(d(R_i^o) . d_i^gt)`` averaged over the batch.
 
@@ -287,8 +288,12 @@ def orient_loss(
     ``v_i + w (1 - v_i)``: the bone direction is what places the elbows and knees.
     ``bone_weights`` (4,) (egovip option, None = all 1) weights both terms per upper bone, so a
     network trained only for its thighs (``--bone-weights 0,0,1,1``) spends itself on them.
+    ``sample_weights`` (B, 4) (egovip option, None = all 1) weights both terms per window and
+    bone (``--outside-weight``: the windows whose limb is outside the fields of view).
     """
     w_bone = torch.ones(4, dtype=y.dtype) if bone_weights is None else bone_weights
+    if sample_weights is not None:
+        w_bone = w_bone * sample_weights
     sq = ((y - y_gt) ** 2).reshape(*y.shape[:-1], 4, 9).sum(-1)
     mse = (w_bone * sq).sum(-1).mean()
     cos = (output_directions(y) * output_directions(y_gt)).sum(-1).clamp(-1 + eps, 1 - eps)

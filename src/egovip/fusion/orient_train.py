@@ -92,6 +92,11 @@ class OrientTrainConfig:
     """egovip option: weight of each upper bone (``UPPER_BONES`` order) in the loss and in the
     choice of ``best.pt`` (the weighted mean of the per-bone errors); ``0, 0, 1, 1`` trains a
     thighs-only network for ``orient-ensemble --leg-runs``."""
+    outside_weight: float = 1.0
+    """egovip option (1: the paper): weight in both loss terms of a bone whose limb (its tip
+    or the lower bone's tip) is outside both fields of view in the window's last frame
+    (``orient_data.upper_bone_outside``). Those are the frames the evaluation's outside-FoV
+    class measures, and the network has only the IMU there."""
     seed: int = 0
     max_minutes: float | None = None
     """Stop after the epoch that exceeds this much training time (summed over resumes)."""
@@ -114,6 +119,11 @@ class OrientTrainConfig:
             raise InputError("bone_weights", "must be 4 finite numbers >= 0, not all 0, got "
                              f"{list(self.bone_weights)}")
         self.bone_weights = w
+        ow = self.outside_weight
+        if isinstance(ow, bool) or not isinstance(ow, int | float) or not (
+                np.isfinite(ow) and ow > 0):
+            raise InputError("outside_weight", f"must be a finite number > 0, got {ow!r}")
+        self.outside_weight = float(ow)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -187,10 +197,15 @@ def evaluate_orient(predict, dataset: OrientWindowDataset, batch: int = 1024) ->
     R_lower = geo.project_to_so3(x_last[:, ROT].reshape(N, 4, 3, 3).astype(float))
     d_vis = x_last[:, VIS_DIR].reshape(N, 4, 3).astype(float)
     vis_err = np.degrees(geo.angle_between(d_vis, R_true[..., :, 1]))
+    outside = dataset.outside_at(np.arange(N))
+    rot = np.degrees(geo.relative_angle(R_pred, R_true))
     return {
         "windows": N,
         "seen_fraction": float(seen.mean()),
+        "outside_fraction": float(outside.mean()),
         "net": orientation_errors(R_pred, R_true, seen),
+        "net_outside_rot_deg": {b: _stats(rot[:, i], outside[:, i])
+                                for i, b in enumerate(UPPER_BONES)},
         "lower": orientation_errors(R_lower, R_true, seen),
         "visual": {"dir_deg": {"seen": _stats(vis_err, seen)}},
     }
@@ -393,8 +408,11 @@ def train_orient(
                    leave=False, disable=None)
         for k in bar:
             b = train_ds.get_batch(order[k * cfg.batch_size : (k + 1) * cfg.batch_size])
+            w_out = (None if cfg.outside_weight == 1.0
+                     else 1.0 + (cfg.outside_weight - 1.0) * b.outside)
             loss = orient_loss(model(b.x), b.y, b.seen, cfg.dir_weight,
-                               unseen_dir_weight=cfg.unseen_dir_weight, bone_weights=w_bone)
+                               unseen_dir_weight=cfg.unseen_dir_weight, bone_weights=w_bone,
+                               sample_weights=w_out)
             run.optimize(model, loss.total, cfg.grad_clip)
             sums += [loss.total.item(), loss.mse.item(), loss.direction.item()]
             bar.set_postfix(loss=f"{sums[0] / (k + 1):.4f}")
@@ -1070,7 +1088,8 @@ def cli_train_orient(args) -> int:
                             augment=augment,
                             dir_weight=float(getattr(args, "dir_weight", 1.0)),
                             bone_weights=_bone_weights(getattr(args, "bone_weights", None)),
-                            unseen_dir_weight=float(getattr(args, "unseen_dir_weight", 0.0)))
+                            unseen_dir_weight=float(getattr(args, "unseen_dir_weight", 0.0)),
+                            outside_weight=float(getattr(args, "outside_weight", 1.0)))
     if not (np.isfinite(cfg.dir_weight) and cfg.dir_weight >= 0):
         raise InputError("--dir-weight", f"must be a finite number >= 0, got {cfg.dir_weight}")
     res = train_orient([Path(d) for d in args.data], Path(args.out), cfg)
