@@ -42,7 +42,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
 * ``no-wrist-track``: without the wrist IMUs bridging the detector's arm gaps (as before
   session 17; ``WristTrackConfig``). ``wrist.FIELD=V``: that ``WristTrackConfig`` field V
   instead (``wrist.net_std_m=0.03``); ``mv.FIELD=V`` the same for ``MultiViewConfig``,
-  ``arm.FIELD=V`` for ``ArmFusionConfig``, ``calib.FIELD=V`` for ``ImuCalibConfig``.
+  ``arm.FIELD=V`` for ``ArmFusionConfig``, ``calib.FIELD=V`` for ``ImuCalibConfig``,
+  ``oov.FIELD=V`` for ``OutOfViewConfig`` (``oov.edge_band_deg=0``: off).
   ``no-arm-fusion``: the seen wrists and elbows as the multi-view step gives them, without
   the forearm IMU (as before session 18). ``no-refeature``: the orientation network's window
   as each frame made it, with that frame's IMU calibration (as before session 18)
@@ -87,6 +88,7 @@ from egovip.fusion.arm_fusion import ArmFusionConfig
 from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
 from egovip.fusion.multiview import MultiViewConfig
 from egovip.fusion.orient_data import UPPER_LIMB_IDX
+from egovip.fusion.out_of_view import OutOfViewConfig
 from egovip.fusion.wrist_track import WristTrackConfig
 from egovip.geometry import matrix_to_rotvec, rotvec_to_matrix
 from egovip.paths import weights_digest
@@ -283,12 +285,13 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
                 gt_joints: str = "", orient_net: str | None = None,
                 skip_clips: tuple[str, ...] = (), gt_part: str = "all") -> dict:
     all_parts = set(variant.split("+"))
-    fields = {p for p in all_parts if p.startswith(("wrist.", "mv.", "arm.", "calib."))}
+    fields = {p for p in all_parts if p.startswith(("wrist.", "mv.", "arm.", "calib.", "oov."))}
     wrist = _config_fields({p for p in fields if p.startswith("wrist.")}, "wrist.",
                            WristTrackConfig)
     mv = _config_fields({p for p in fields if p.startswith("mv.")}, "mv.", MultiViewConfig)
     arm = _config_fields({p for p in fields if p.startswith("arm.")}, "arm.", ArmFusionConfig)
     calib = _config_fields({p for p in fields if p.startswith("calib.")}, "calib.", ImuCalibConfig)
+    oov = _config_fields({p for p in fields if p.startswith("oov.")}, "oov.", OutOfViewConfig)
     parts, fractions = _split_fractions(all_parts - fields)
     unknown = parts - KNOWN
     if unknown:
@@ -311,7 +314,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
         balance=BalanceConfig(weight=fractions.get("balance", BalanceConfig.weight)),
         wrist_track=WristTrackConfig(enabled="no-wrist-track" not in parts, **wrist),
         arm_fusion=ArmFusionConfig(enabled="no-arm-fusion" not in parts, **arm),
-        imu_calib=ImuCalibConfig(**calib))
+        imu_calib=ImuCalibConfig(**calib), out_of_view=OutOfViewConfig(**oov))
     errs = []
     for clip in sorted((folder / "captures").iterdir()):
         if clip.name in skip_clips:

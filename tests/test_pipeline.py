@@ -249,6 +249,18 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
         err = capsys.readouterr().err
         assert "--balance-weight" in err and len(err.strip().splitlines()) == 1, (method, value)
         assert not bad.exists()
+    # --out-of-view-band: saved with the result; for ours only, >= 0
+    assert load_result(out).config["reconstructor"]["out_of_view"]["edge_band_deg"] == 20.0
+    assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
+                 "--detections", str(det), "--no-shape", "--out-of-view-band", "0"]) == 0
+    assert load_result(off).config["reconstructor"]["out_of_view"]["edge_band_deg"] == 0.0
+    capsys.readouterr()
+    for method, value in (("ours", "-1"), ("ours", "inf"), ("ours8", "20")):
+        assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
+                     "--method", method, "--out-of-view-band", value]) == 2
+        err = capsys.readouterr().err
+        assert "--out-of-view-band" in err and len(err.strip().splitlines()) == 1, (method, value)
+        assert not bad.exists()
     # --no-wrist-track: saved with the result; for ours only
     assert load_result(out).config["reconstructor"]["wrist_track"]["enabled"] is True
     assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -324,6 +325,17 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                     raise InputError("--balance-weight", "must be in [0, 1] (0: off), got "
                                      f"{args.balance_weight!r}")
                 extra["balance"] = BalanceConfig(weight=args.balance_weight)
+            if getattr(args, "out_of_view_band", None) is not None:
+                from egovip.fusion.out_of_view import OutOfViewConfig
+
+                if args.method != "ours":
+                    raise InputError("--out-of-view-band", f"only for --method ours (method "
+                                     f"{args.method!r} does not move unseen arms)")
+                band = args.out_of_view_band
+                if not (math.isfinite(band) and band >= 0):
+                    raise InputError("--out-of-view-band", "must be a finite number of degrees "
+                                     f">= 0 (0: off), got {band!r}")
+                extra["out_of_view"] = OutOfViewConfig(edge_band_deg=band)
             if args.no_wrist_track:
                 from egovip.fusion.wrist_track import WristTrackConfig
 
@@ -603,6 +615,9 @@ def build_parser() -> argparse.ArgumentParser:
     to.add_argument("--unseen-dir-weight", type=float, default=0.0,
                     help="egovip option: weight of eq. 13's direction term for unseen bones "
                          "(0: the paper, seen bones only)")
+    to.add_argument("--outside-weight", type=float, default=1.0,
+                    help="egovip option: loss weight of a bone whose limb is outside both fields "
+                         "of view in the window's last frame (1: the paper)")
     to.add_argument("--body-cues", action="store_true",
                     help="egovip addition: also feed the head velocity, the head's drop below the "
                          "standing height and the hip height (77 features; docs/orient_net.md)")
@@ -774,6 +789,10 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--balance-weight", type=float, default=None, metavar="W",
                     help="ours: the quiet-standing balance prior's pull on the unseen thighs, "
                          "0-1 (default 0.35; 0: off, the paper's method; docs/pipeline.md)")
+    rc.add_argument("--out-of-view-band", type=float, default=None, metavar="DEG",
+                    help="ours: an undetected arm estimated less than DEG inside a camera's "
+                         "field of view is raised out of it (default 20; 0: off, the paper; "
+                         "docs/pipeline.md)")
     rc.add_argument("--no-wrist-track", action="store_true",
                     help="ours: the orientation network's upper arms alone, without the wrist "
                          "IMUs bridging the detector's gaps (the paper; docs/pipeline.md)")

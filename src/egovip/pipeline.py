@@ -19,6 +19,9 @@ Per frame (``Reconstructor.step``, online: one frame in, one pose out, no future
    joints, shape (``fusion.BodyFit``) -> :class:`~egovip.fusion.BodyState`.
 6. **Quiet standing** (egovip addition, ``ours``; :class:`BalanceConfig`): while both ankle
    sensors are still, the unseen thighs turn so that the body stands over its feet.
+7. **Arms out of view** (egovip addition, ``ours``; ``fusion.out_of_view``): an arm the
+   detector does not report, estimated at the edge of a camera's view where the camera would
+   have seen it, is raised out of the view.
 
 Methods (``ReconstructorConfig.method``):
 
@@ -68,6 +71,7 @@ from egovip.fusion.orient_data import (
     UPPER_TIP,
     OrientFeatureBuilder,
 )
+from egovip.fusion.out_of_view import ArmOutOfView, OutOfViewConfig
 from egovip.fusion.wrist_track import WristTrackConfig, WristTracker
 from egovip.geometry import matrix_to_rotvec, normalize
 from egovip.vision.depth_scale import WearerHeight, WearerHeightConfig
@@ -256,6 +260,9 @@ class ReconstructorConfig:
     arm_fusion: ArmFusionConfig = field(default_factory=ArmFusionConfig)
     """``ours``: a seen wrist (and its elbow) fused with the forearm IMU by least squares
     (egovip addition, ``egovip.fusion.arm_fusion``, docs/pipeline.md)."""
+    out_of_view: OutOfViewConfig = field(default_factory=OutOfViewConfig)
+    """``ours``: an undetected arm estimated at the edge of a camera's view is raised out of
+    it (egovip addition, ``egovip.fusion.out_of_view``, docs/pipeline.md)."""
     infer_hidden_middle: bool = False
     """Where a wrist (ankle) is seen but its elbow (knee) is not, place the middle joint at
     ``tip - l_lower d(R_lower)`` from the lower bone's IMU rotation, so the upper bone has a
@@ -717,6 +724,8 @@ class Reconstructor:
         self.body = BodyFit(None, cfg.body_fit)
         self.legs = LegLengthFromFloor(cfg.floor)
         self.balance = QuietStandingBalance(cfg.balance, fps)
+        self.out_of_view = (ArmOutOfView(cfg.out_of_view, rig.cameras)
+                            if cfg.method == "ours" and cfg.out_of_view.enabled else None)
         self.wrists = (WristTracker(cfg.wrist_track, mounts[:2], fps)
                        if cfg.method == "ours" and cfg.wrist_track.enabled else None)
         if cfg.calibration and self.calib is None:
@@ -768,6 +777,8 @@ class Reconstructor:
         self._rf: dict | None = None  # orient_refeature's ring arrays
         self.legs.reset()
         self.balance.reset()
+        if self.out_of_view is not None:
+            self.out_of_view.reset()
         if self.wrists is not None:
             self.wrists.reset()
         self._wearer.reset()
@@ -912,6 +923,10 @@ class Reconstructor:
             fused = state.joints_world.copy()  # BalanceConfig: quiet standing
             self.balance.step(state, imu_res.R_I[_ANKLE_SITES],
                               None if acc_used is None else acc_used[_ANKLE_SITES], lengths)
+        if self.out_of_view is not None and upper is not None:
+            if fused is state.joints_world:  # OutOfViewConfig: not fed back either
+                fused = state.joints_world.copy()
+            self.out_of_view.step(state, frame.T_world_head)
         timings["body_fit"] = (time.perf_counter() - t4) * 1e3
         self._state = state
         # the multi-view step's previous frame without the floor's hip move (and without

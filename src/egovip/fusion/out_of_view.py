@@ -1,0 +1,149 @@
+"""Arms the cameras would have seen: negative evidence from the field of view (egovip addition).
+
+The orientation network (paper 4.5) places an arm the detector does not report from the wrist
+IMU and the window's past. Where the arm has left the view upward (an arm raise, a wave, a
+punch), the estimated upper arm is often too low (docs/orient_net.md: 15-25 degrees on the
+validation clip ``slash_normal`` and on ``punch``), and so the elbow and wrist land just
+inside the edge of the fisheye images. There the cameras would have seen them: near the edge
+of a downward view nothing of the body stands between the camera and the arm, which is why
+the undetected arm joints of the validation and comparison captures that the estimate puts
+within 20 degrees of the edge are the ones truly outside the view (docs/pipeline.md; the
+occluded ones, hidden behind the torso, lie 40 degrees and more inside it).
+
+So :class:`ArmOutOfView`, each frame after the body fit, for each arm whose elbow and wrist
+were both left undetected (``BodyState.observed``):
+
+1. The margin of each of the two joints in each camera: ``half_fov - angle from the optical
+   axis`` (degrees) where the joint is in the field of view (``FisheyeCamera.in_fov``).
+2. If a joint is in a field of view and every such joint's margin is below
+   ``edge_band_deg``, the upper arm turns about the shoulder by the smallest multiple of
+   ``step_deg`` (at most ``max_turn_deg``) that takes both joints out of both fields of view.
+   The turn raises the arm: its axis is ``u x z`` (``u`` the upper arm, ``z`` up), so the
+   elbow moves up in the vertical plane through the upper arm. The forearm keeps its IMU
+   rotation and moves with the elbow.
+3. Where no such turn exists, or the upper arm is vertical, the arm is left as it was.
+
+``ours`` only (``ReconstructorConfig.out_of_view``); the result is not fed back to the next
+frame's multi-view step. Frames are those of docs/conventions.md: world z up,
+``T_world_cam = T_world_head @ camera.T_head_cam``, ``p_cam = R^T (p_world - o)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from egovip import geometry as geo
+from egovip import skeleton as sk
+from egovip.errors import InputError
+
+#: (shoulder, elbow, wrist) joint indices and the upper-arm limb bone of each arm (l, r).
+_ARMS = tuple((sk.J[f"{s}_shoulder"], sk.J[f"{s}_elbow"], sk.J[f"{s}_wrist"],
+               sk.LIMB_BONES.index(f"{s}_upper_arm")) for s in "lr")
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class OutOfViewConfig:
+    """:class:`ArmOutOfView`'s settings (egovip addition; docs/pipeline.md)."""
+
+    edge_band_deg: float = 20.0
+    """An undetected arm joint estimated in a field of view less than this far (degrees from
+    its edge) is taken to be outside it (0: off). Chosen on the validation captures."""
+    max_turn_deg: float = 60.0
+    """Largest turn of the upper arm."""
+    step_deg: float = 1.0
+    """Resolution of the turn."""
+
+    def __post_init__(self) -> None:
+        for name, lo in (("edge_band_deg", 0.0), ("max_turn_deg", 0.0), ("step_deg", 0.0)):
+            v = getattr(self, name)
+            zero_ok = name == "edge_band_deg"
+            ok = (not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+                  and (v >= lo if zero_ok else v > lo))
+            if not ok:
+                raise InputError(f"OutOfViewConfig.{name}", "must be a finite number "
+                                 f"{'>=' if zero_ok else '>'} 0, got {v!r}")
+        if self.step_deg > self.max_turn_deg:
+            raise InputError("OutOfViewConfig.step_deg", f"must not exceed max_turn_deg "
+                             f"({self.max_turn_deg}), got {self.step_deg!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.edge_band_deg > 0
+
+
+class ArmOutOfView:
+    """Moves undetected arms estimated at the edge of the cameras' view out of it
+    (:class:`OutOfViewConfig`). Stateless between frames; ``turn_deg`` (2,) is the last
+    frame's turn of each arm (0: not moved)."""
+
+    def __init__(self, config: OutOfViewConfig, cameras: Sequence) -> None:
+        self.config = config
+        self.cameras = tuple(cameras)
+        if not self.cameras:
+            raise InputError("ArmOutOfView", "needs at least one camera")
+        self._phis = np.radians(np.arange(config.step_deg, config.max_turn_deg + 1e-9,
+                                          config.step_deg))
+        self.reset()
+
+    def reset(self) -> None:
+        self.turn_deg = np.zeros(2)
+
+    def _in_view(self, T_world_cams: list[np.ndarray], P: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """For points P (..., 3): in any field of view (...,) and the largest margin
+        ``half_fov - angle`` in degrees over the cameras whose view holds the point (-inf
+        where none does)."""
+        inside = np.zeros(P.shape[:-1], bool)
+        margin = np.full(P.shape[:-1], -np.inf)
+        for cam, T in zip(self.cameras, T_world_cams, strict=True):
+            p_cam = (P - T[:3, 3]) @ T[:3, :3]
+            ins = cam.in_fov(p_cam)
+            m = np.degrees(cam.half_fov - cam.angle_from_axis(p_cam))
+            margin = np.where(ins, np.maximum(margin, m), margin)
+            inside |= ins
+        return inside, margin
+
+    def step(self, state, T_world_head: np.ndarray) -> None:
+        """Turn, in place, the upper arms of ``state`` (an ``egovip.fusion.BodyState``) whose
+        undetected elbow and wrist lie at the edge of a camera's view. ``T_world_head`` (4, 4)
+        is this frame's headset pose."""
+        self.turn_deg = np.zeros(2)
+        if not self.config.enabled:
+            return
+        J = state.joints_world
+        T_head = np.asarray(T_world_head, float)
+        if T_head.shape != (4, 4) or not np.isfinite(T_head).all():
+            return
+        Ts = [T_head @ np.asarray(c.T_head_cam, float) for c in self.cameras]
+        for i, (s, e, w, ua) in enumerate(_ARMS):
+            if state.observed[e] or state.observed[w] or not np.isfinite(J[[s, e, w]]).all():
+                continue
+            inside, margin = self._in_view(Ts, J[[e, w]])
+            if not inside.any() or margin[inside].max() >= self.config.edge_band_deg:
+                continue
+            u, f = J[e] - J[s], J[w] - J[e]
+            axis = np.cross(u, _UP)
+            n = float(np.linalg.norm(axis))
+            if n < 1e-6 * max(float(np.linalg.norm(u)), 1e-9):
+                continue  # a vertical upper arm: no raising direction
+            R = geo.axis_angle(np.broadcast_to(axis / n, (len(self._phis), 3)), self._phis)
+            elbows = J[s] + R @ u
+            wrists = elbows + f
+            ins_e, _ = self._in_view(Ts, elbows)
+            ins_w, _ = self._in_view(Ts, wrists)
+            out = np.flatnonzero(~ins_e & ~ins_w)
+            if out.size == 0:
+                continue
+            k = int(out[0])
+            J[e], J[w] = elbows[k], wrists[k]
+            state.bone_rot[ua] = R[k] @ state.bone_rot[ua]
+            state.bone_rot_all[sk.LIMB_BONE_IDX[ua]] = state.bone_rot[ua]
+            self.turn_deg[i] = math.degrees(self._phis[k])
+
+
+__all__ = ["ArmOutOfView", "OutOfViewConfig"]
