@@ -126,3 +126,24 @@ def test_config_is_checked_in_one_line():
     assert not OutOfViewConfig(edge_band_deg=0).enabled and OutOfViewConfig().enabled
     with pytest.raises(InputError, match="camera"):
         ArmOutOfView(OutOfViewConfig(), [])
+
+
+def test_the_view_test_is_the_cameras_in_fov_with_and_without_a_cropped_image():
+    """The fast path (angle alone where the half-angle circle lies in the image) and the
+    projected one give FisheyeCamera.in_fov exactly, and the margin where inside."""
+    cams = default_rig().cameras
+    d = cams[0].to_dict()
+    d["intrinsics"] = {**d["intrinsics"], "fx": 180.0, "fy": 180.0}  # the circle overflows
+    cropped = type(cams[0]).from_dict(d)
+    rng = np.random.default_rng(3)
+    P = T_HEAD[:3, 3] + rng.normal(size=(4000, 3)) * 0.6
+    for cam_set, fast in (((cams[0], cams[1]), [True, True]), ((cropped,), [False])):
+        oov = ArmOutOfView(OutOfViewConfig(), cam_set)
+        assert oov._angle_only == fast
+        inside, margin = oov._in_view([T_HEAD @ c.T_head_cam for c in cam_set], P)
+        want = np.zeros(len(P), bool)
+        for c in cam_set:
+            T = T_HEAD @ c.T_head_cam
+            want |= c.in_fov((P - T[:3, 3]) @ T[:3, :3])
+        assert np.array_equal(inside, want) and 0.2 < want.mean() < 0.95
+        assert np.isfinite(margin[inside]).all() and (margin[~inside] == -np.inf).all()

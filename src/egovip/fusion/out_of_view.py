@@ -88,6 +88,17 @@ class ArmOutOfView:
             raise InputError("ArmOutOfView", "needs at least one camera")
         self._phis = np.radians(np.arange(config.step_deg, config.max_turn_deg + 1e-9,
                                           config.step_deg))
+        # Where a camera's whole half-angle circle projects into its image (the default rig's
+        # fisheyes: the circle touches the image edges), in_fov is the angle test alone and
+        # the projection is skipped (a disc star-shaped about the principal point whose rim
+        # lies in the convex image lies in it).
+        az = np.linspace(0.0, 2.0 * np.pi, 361)
+        self._angle_only = []
+        for cam in self.cameras:
+            th = cam.half_fov - 1e-9
+            rim = np.stack([np.sin(th) * np.cos(az), np.sin(th) * np.sin(az),
+                            np.full_like(az, np.cos(th))], axis=-1)
+            self._angle_only.append(bool(cam.in_image(cam.project(rim)).all()))
         self.reset()
 
     def reset(self) -> None:
@@ -95,16 +106,21 @@ class ArmOutOfView:
 
     def _in_view(self, T_world_cams: list[np.ndarray], P: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-        """For points P (..., 3): in any field of view (...,) and the largest margin
+        """For points P (N, 3): in any field of view (N,) and the largest margin
         ``half_fov - angle`` in degrees over the cameras whose view holds the point (-inf
-        where none does)."""
-        inside = np.zeros(P.shape[:-1], bool)
-        margin = np.full(P.shape[:-1], -np.inf)
-        for cam, T in zip(self.cameras, T_world_cams, strict=True):
+        where none does). ``FisheyeCamera.in_fov``, with the projection (the image bounds)
+        computed only for the points within the half angle, and not at all for a camera
+        whose half-angle circle lies in its image."""
+        inside = np.zeros(len(P), bool)
+        margin = np.full(len(P), -np.inf)
+        for cam, T, angle_only in zip(self.cameras, T_world_cams, self._angle_only, strict=True):
             p_cam = (P - T[:3, 3]) @ T[:3, :3]
-            ins = cam.in_fov(p_cam)
-            m = np.degrees(cam.half_fov - cam.angle_from_axis(p_cam))
-            margin = np.where(ins, np.maximum(margin, m), margin)
+            ang = cam.angle_from_axis(p_cam)
+            ins = ang <= cam.half_fov + 1e-12
+            if ins.any() and not angle_only:
+                k = np.flatnonzero(ins)
+                ins[k] = cam.in_image(cam.project(p_cam[k]))
+            margin = np.where(ins, np.maximum(margin, np.degrees(cam.half_fov - ang)), margin)
             inside |= ins
         return inside, margin
 
@@ -119,11 +135,16 @@ class ArmOutOfView:
         T_head = np.asarray(T_world_head, float)
         if T_head.shape != (4, 4) or not np.isfinite(T_head).all():
             return
+        arms = [i for i, (s, e, w, _) in enumerate(_ARMS) if not (
+            state.observed[e] or state.observed[w]) and np.isfinite(J[[s, e, w]]).all()]
+        if not arms:
+            return
         Ts = [T_head @ np.asarray(c.T_head_cam, float) for c in self.cameras]
-        for i, (s, e, w, ua) in enumerate(_ARMS):
-            if state.observed[e] or state.observed[w] or not np.isfinite(J[[s, e, w]]).all():
-                continue
-            inside, margin = self._in_view(Ts, J[[e, w]])
+        idx = [j for i in arms for j in _ARMS[i][1:3]]  # elbow, wrist of each candidate arm
+        inside_all, margin_all = self._in_view(Ts, J[idx])
+        for k, i in enumerate(arms):
+            s, e, w, ua = _ARMS[i]
+            inside, margin = inside_all[2 * k:2 * k + 2], margin_all[2 * k:2 * k + 2]
             if not inside.any() or margin[inside].max() >= self.config.edge_band_deg:
                 continue
             u, f = J[e] - J[s], J[w] - J[e]
@@ -134,9 +155,8 @@ class ArmOutOfView:
             R = geo.axis_angle(np.broadcast_to(axis / n, (len(self._phis), 3)), self._phis)
             elbows = J[s] + R @ u
             wrists = elbows + f
-            ins_e, _ = self._in_view(Ts, elbows)
-            ins_w, _ = self._in_view(Ts, wrists)
-            out = np.flatnonzero(~ins_e & ~ins_w)
+            ins, _ = self._in_view(Ts, np.concatenate([elbows, wrists]))
+            out = np.flatnonzero(~ins[:len(R)] & ~ins[len(R):])
             if out.size == 0:
                 continue
             k = int(out[0])
