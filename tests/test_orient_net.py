@@ -953,3 +953,31 @@ def test_quantized_network_is_close_to_the_float_one_and_batch_invariant(tmp_pat
     junk.write_text("not onnx")
     with pytest.raises(InputError, match=r"junk\.onnx"):
         quantize_onnx(junk, tmp_path / "qj.onnx")
+    # --legs-onnx: float arms with the int8 file's thighs. The composed file is quantized (one
+    # window a call) and equals its parts; composed again with that split as its thighs, only
+    # the split's thigh branch is kept (no node of its arms left in the graph).
+    comp = tmp_path / "comp"
+    assert cli_main(["train", "orient-ensemble", "--arms-onnx", str(run / "orient_net.onnx"),
+                     "--legs-onnx", str(out / "orient_net.onnx"), "--data", str(tiny_dataset),
+                     "--out", str(comp)]) == 0
+    c = OrientationNetwork.from_file(comp / "orient_net.onnx")
+    assert c.quantized
+    yc = c.predict_root(w)
+    np.testing.assert_array_equal(yc[:, 18:], yq[:, 18:])
+    assert np.abs(yc[:, :18] - yf[:, :18]).max() < 1e-5
+    card_c = json.loads((comp / "orient_net.json").read_text())
+    assert card_c["legs"]["card"]["source"]["card"]["command"] == "pytest mlp 256"
+    assert "--legs-onnx" in (comp / "orient_net.md").read_text()
+    from egovip.fusion.orient_net import compose_limb_split_onnx
+
+    nested = compose_limb_split_onnx(run / "orient_net.onnx", comp / "orient_net.onnx",
+                                     tmp_path / "nested.onnx")
+    names = [n.name for n in onnx.load(str(nested)).graph.node]
+    assert not any(n.startswith("legs/arms/") for n in names)
+    assert any(n.startswith("legs/legs/") for n in names)
+    yn = OrientationNetwork.from_file(nested).predict_root(w)
+    np.testing.assert_array_equal(yn[:, 18:], yq[:, 18:])
+    assert cli_main(["train", "orient-ensemble", "--arms-onnx", str(run / "orient_net.onnx"),
+                     "--legs-onnx", str(out / "orient_net.onnx"), "--leg-runs", str(run),
+                     "--data", str(tiny_dataset), "--out", str(tmp_path / "z")]) == 2
+

@@ -250,7 +250,10 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
         assert "--balance-weight" in err and len(err.strip().splitlines()) == 1, (method, value)
         assert not bad.exists()
     # --out-of-view-band: saved with the result; for ours only, >= 0
-    assert load_result(out).config["reconstructor"]["out_of_view"]["edge_band_deg"] == 20.0
+    from egovip.fusion.out_of_view import OutOfViewConfig
+
+    assert load_result(out).config["reconstructor"]["out_of_view"]["edge_band_deg"] == (
+        OutOfViewConfig().edge_band_deg)
     assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
                  "--detections", str(det), "--no-shape", "--out-of-view-band", "0"]) == 0
     assert load_result(off).config["reconstructor"]["out_of_view"]["edge_band_deg"] == 0.0

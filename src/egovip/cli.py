@@ -637,6 +637,10 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("--leg-runs", nargs="+", metavar="DIR", default=None,
                     help="take the thighs from the mean of these runs instead (the upper "
                          "arms from --runs)")
+    te.add_argument("--legs-onnx", default=None, metavar="FILE.onnx",
+                    help="take the thighs from this exported network (e.g. the shipped "
+                         "orient_net.onnx, whose runs are gone) instead of --leg-runs; the upper "
+                         "arms from --runs or --arms-onnx")
     te.add_argument("--data", required=True, nargs="+", metavar="DIR",
                     help="dataset folders for the val / test evaluation")
     te.add_argument("--out", required=True, metavar="DIR")
@@ -791,7 +795,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "0-1 (default 0.35; 0: off, the paper's method; docs/pipeline.md)")
     rc.add_argument("--out-of-view-band", type=float, default=None, metavar="DEG",
                     help="ours: an undetected arm estimated less than DEG inside a camera's "
-                         "field of view is raised out of it (default 20; 0: off, the paper; "
+                         "field of view is raised out of it (default 30; 0: off, the paper; "
                          "docs/pipeline.md)")
     rc.add_argument("--no-wrist-track", action="store_true",
                     help="ours: the orientation network's upper arms alone, without the wrist "

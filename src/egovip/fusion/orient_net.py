@@ -389,14 +389,26 @@ def export_onnx(model: nn.Module, path: str | Path,
     return path
 
 
+def _prune(nodes: list, inits: list, output: str) -> tuple[list, list]:
+    """The nodes (in order) and initializers that ``output`` depends on."""
+    need, keep = {output}, []
+    for n in reversed(nodes):
+        if any(o in need for o in n.output):
+            keep.append(n)
+            need.update(n.input)
+    return keep[::-1], [t for t in inits if t.name in need]
+
+
 def compose_limb_split_onnx(arms_path: str | Path, legs_path: str | Path, path: str | Path,
                             metadata: dict | None = None) -> Path:
     """One ONNX file from two exported orientation networks: the upper arms' outputs of
     ``arms_path``, the thighs' of ``legs_path`` (``OrientLimbSplit`` at the ONNX level, for
     an arms network whose training runs are gone but whose file and card ship). Both graphs
     read the same input ``x``; their node and tensor names are prefixed ``arms/`` and
-    ``legs/``. The metadata is the arms file's (window, fps, features), updated by
-    ``metadata``."""
+    ``legs/``. A part that is itself such a split contributes only the branch used (its own
+    ``arms/`` or ``legs/`` network): nodes no output depends on are dropped, so composing
+    with a shipped split file does not run its other half. The metadata is the arms file's
+    (window, fps, features), updated by ``metadata``."""
     import onnx
     from onnx import compose, helper, numpy_helper
 
@@ -422,13 +434,17 @@ def compose_limb_split_onnx(arms_path: str | Path, legs_path: str | Path, path: 
             n.input[:] = ["x" if name == prefix + "x" else name for name in n.input]
         nodes += list(m.graph.node)
         inits += list(m.graph.initializer)
+    # the output of each part: a split part's own branch for that limb group, else its y
+    outs = [prefix + (prefix + "y" if "limbs" in meta else "y")
+            for _, meta, prefix in models]
     mask = np.zeros(N_OUTPUTS, np.float32)
     mask[THIGH_OUTPUTS] = 1.0
     inits += [numpy_helper.from_array(mask, "split/thigh_mask"),
               numpy_helper.from_array(1.0 - mask, "split/arm_mask")]
-    nodes += [helper.make_node("Mul", ["arms/y", "split/arm_mask"], ["split/arms"]),
-              helper.make_node("Mul", ["legs/y", "split/thigh_mask"], ["split/legs"]),
+    nodes += [helper.make_node("Mul", [outs[0], "split/arm_mask"], ["split/arms"]),
+              helper.make_node("Mul", [outs[1], "split/thigh_mask"], ["split/legs"]),
               helper.make_node("Add", ["split/arms", "split/legs"], ["y"])]
+    nodes, inits = _prune(nodes, inits, "y")
     x_in = a.graph.input[0]
     x_in.name = "x"
     y_out = a.graph.output[0]
@@ -439,6 +455,11 @@ def compose_limb_split_onnx(arms_path: str | Path, legs_path: str | Path, path: 
     meta = dict(meta_a)
     meta.update({"limbs": "upper arms from the first network, thighs from the second",
                  "legs_config": meta_b.get("config", "")})
+    quant = [f"{part}: {m[QUANT_KEY]}" for part, m in (("arms", meta_a), ("legs", meta_b))
+             if QUANT_KEY in m]
+    meta.pop(QUANT_KEY, None)
+    if quant:  # an int8 part quantizes its activations per call: run one window at a time
+        meta[QUANT_KEY] = "; ".join(quant)
     meta.update({k: str(v) for k, v in (metadata or {}).items()})
     for k, v in meta.items():
         model.metadata_props.add(key=k, value=v)

@@ -725,35 +725,51 @@ def ensemble_orient(runs: Sequence[str | Path], data_dir, out_dir: str | Path,
 
 
 def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_dir,
-                   out_dir: str | Path, command: str = "") -> OrientTrainResult:
+                   out_dir: str | Path, command: str = "",
+                   legs_onnx: str | Path | None = None) -> OrientTrainResult:
     """The upper arms of an exported network file (``arms_onnx``, e.g. the shipped one, whose
     own card records how it was trained) with the thighs of finished runs (their mean), as one
     ONNX file (``compose_limb_split_onnx``), evaluated on val and test of ``data_dir``, with a
     model card naming both parts. The thighs' network is ``out_dir/legs/orient_net.onnx``
-    (its own card beside it; a single run's file when one run is given)."""
+    (its own card beside it; a single run's file when one run is given). With ``legs_onnx``
+    instead of ``leg_runs`` the thighs come from that exported file (e.g. the shipped one,
+    whose runs are gone); its card is kept whole in the new card (``legs.card``)."""
     from egovip.paths import weights_digest
 
     leg_runs = list(leg_runs)
-    if not leg_runs:
-        raise InputError("--leg-runs", "--arms-onnx needs at least one run for the thighs")
+    if bool(leg_runs) == (legs_onnx is not None):
+        raise InputError("--leg-runs", "the thighs need either runs (--leg-runs) or an exported "
+                         "network (--legs-onnx)")
     arms_onnx = require_file(arms_onnx, "--arms-onnx network")
     arms_net = OrientationNetwork.from_file(arms_onnx)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if len(leg_runs) >= 2:
-        legs_onnx = ensemble_orient(leg_runs, data_dir, out / "legs",
-                                    command=command + "  # its thighs' part").onnx_path
+    legs_card: dict = {}
+    if legs_onnx is not None:
+        legs_onnx = require_file(legs_onnx, "--legs-onnx network")
+        legs_card_path = Path(legs_onnx).with_suffix(".json")
+        legs_card = load_json(require_file(legs_card_path, "the thighs network's model card"),
+                              "model card")
+        if not isinstance(legs_card, dict):
+            raise InputError(legs_card_path, "the model card must be a JSON object")
+        cfg0 = _source_config(legs_card, legs_card_path)
+        members = []
     else:
-        legs_onnx = require_file(Path(leg_runs[0]) / ONNX_NAME, "the leg run's network")
-    members = [_load_member(r) for r in leg_runs]
-    cfg0 = members[0][1]
+        if len(leg_runs) >= 2:
+            legs_onnx = ensemble_orient(leg_runs, data_dir, out / "legs",
+                                        command=command + "  # its thighs' part").onnx_path
+        else:
+            legs_onnx = require_file(Path(leg_runs[0]) / ONNX_NAME, "the leg run's network")
+        members = [_load_member(r) for r in leg_runs]
+        cfg0 = members[0][1]
     if cfg0.net.n_features != arms_net.n_features or cfg0.net.window != arms_net.window:
-        raise InputError(leg_runs[0], f"takes {cfg0.net.n_features} features x "
+        raise InputError(leg_runs[0] if leg_runs else legs_onnx,
+                         f"takes {cfg0.net.n_features} features x "
                          f"{cfg0.net.window} frames, {arms_onnx} {arms_net.n_features} x "
                          f"{arms_net.window}")
     onnx_path = compose_limb_split_onnx(arms_onnx, legs_onnx, out / ONNX_NAME, {
         "arms": weights_digest(arms_onnx), "legs": weights_digest(legs_onnx),
-        "seed": ",".join(str(c.seed) for _, c, _ in members)})
+        "seed": ",".join(str(c.seed) for _, c, _ in members) or "see legs card"})
     net = OrientationNetwork.from_file(onnx_path)
     dirs = _data_dirs(data_dir)
     eval_sets = _eval_sets(dirs, cfg0)
@@ -785,11 +801,13 @@ def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_d
                     "(paper 4.5)", "onnx": ONNX_NAME, "command": command,
            "arms": {"file": str(arms_onnx), "digest": weights_digest(arms_onnx),
                     "command": arms_card.get("command"), "members": arms_card.get("members")},
-           "legs": {"file": str(legs_onnx), "digest": weights_digest(legs_onnx)},
+           "legs": {"file": str(legs_onnx), "digest": weights_digest(legs_onnx),
+                    **({"card": legs_card} if legs_card else {})},
            "members": rows, "written": time.strftime("%Y-%m-%d %H:%M:%S %z"), "data": data,
            "metrics": metrics, "onnx_max_abs_diff": diff, "onnx_step_latency_ms": latency,
            "train_seconds": float(sum(r["train_seconds"] or 0.0 for r in rows))
-           + float(arms_card.get("train_seconds") or 0.0)}
+           + float(arms_card.get("train_seconds") or 0.0)
+           + float(_card_train_seconds(legs_card))}
     (out / "orient_net.json").write_text(json.dumps(doc, indent=2))
     lines = [
         "# Orientation network: upper arms of one network, thighs of another (paper 4.5)", "",
@@ -804,14 +822,24 @@ def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_d
         "Runtime, 1 thread, median)",
         f"- Upper arms: `{arms_onnx}` ({doc['arms']['digest']}), made by "
         f"`{arms_card.get('command')}`; its members:"]
-    for m in arms_card.get("members") or []:
+    src_card = (arms_card.get("source") or {}).get("card") or {}  # an int8 file's source
+    for m in arms_card.get("members") or src_card.get("members") or []:
         lines.append(f"  - seed {m.get('seed')}, best epoch {m.get('best_epoch')}: "
                      f"`{m.get('command')}`")
+    if legs_card:
+        lines.append(f"- Thighs: `{legs_onnx}` ({doc['legs']['digest']}), made by "
+                     f"`{legs_card.get('command')}`; its card is kept whole in this card's "
+                     "JSON (`legs.card`)")
     lines += [f"- Evaluated on {', '.join('`' + r['dir'] + '`' for r in data['dirs'])} with the "
               "thighs' first member's input corruption", "",
               "| thighs member | seed | best epoch | train min | val thighs rot (deg) | command |",
               "|---|---|---|---|---|---|"]
-    for r in rows:
+    legs_src = (legs_card.get("source") or {}).get("card") or legs_card
+    shown = rows or [{"run": m.get("run"), "seed": m.get("seed"), "best_epoch": m.get("best_epoch"),
+                      "train_seconds": m.get("train_seconds"),
+                      "val_thigh_rot_deg": m.get("val_thigh_rot_deg"), "command": m.get("command")}
+                     for m in legs_src.get("members") or []]  # the thighs file's own members
+    for r in shown:
         mins = "-" if r["train_seconds"] is None else f"{r['train_seconds'] / 60:.1f}"
         lines.append(f"| `{r['run']}` | {r['seed']} | {r['best_epoch']} | {mins} | "
                      f"{_fmt(r['val_thigh_rot_deg'])} | `{r['command']}` |")
@@ -819,6 +847,16 @@ def compose_orient(arms_onnx: str | Path, leg_runs: Sequence[str | Path], data_d
     return OrientTrainResult(onnx_path=onnx_path, card_path=card_path, epochs_done=0,
                              best_epoch=0, metrics=metrics, onnx_max_abs_diff=diff,
                              train_seconds=doc["train_seconds"])
+
+
+def _card_train_seconds(card: dict) -> float:
+    """The training time a model card records: its own, else its source's (an int8 file)."""
+    if not card:
+        return 0.0
+    t = card.get("train_seconds")
+    if t is None and isinstance(card.get("source"), dict):
+        return _card_train_seconds(card["source"].get("card") or {})
+    return float(t or 0.0)
 
 
 def _source_config(card: dict, card_path: Path) -> OrientTrainConfig:
@@ -1002,14 +1040,26 @@ def cli_ensemble_orient(args) -> int:
     leg_runs = list(getattr(args, "leg_runs", None) or [])
     runs = list(getattr(args, "runs", None) or [])
     arms_onnx = getattr(args, "arms_onnx", None)
+    legs_onnx = getattr(args, "legs_onnx", None)
     if bool(runs) == bool(arms_onnx):
         raise InputError("orient-ensemble", "give either --runs or --arms-onnx (the upper arms' "
                          "source)")
+    if legs_onnx and leg_runs:
+        raise InputError("--legs-onnx", "replaces --leg-runs: give one of them")
     command = "egovip train orient-ensemble " + " ".join(
         (["--runs", *map(shlex.quote, runs)] if runs else ["--arms-onnx", shlex.quote(arms_onnx)])
         + (["--leg-runs", *map(shlex.quote, leg_runs)] if leg_runs else [])
+        + (["--legs-onnx", shlex.quote(legs_onnx)] if legs_onnx else [])
         + ["--data", *map(shlex.quote, args.data), "--out", shlex.quote(args.out)])
-    if arms_onnx:
+    if legs_onnx and arms_onnx:
+        res = compose_orient(arms_onnx, [], [Path(d) for d in args.data], Path(args.out),
+                             command, legs_onnx=legs_onnx)
+    elif legs_onnx:  # the upper arms' ensemble first, then the thighs of the given file
+        arms = ensemble_orient(runs, [Path(d) for d in args.data], Path(args.out) / "arms",
+                               command + "  # its upper arms' part")
+        res = compose_orient(arms.onnx_path, [], [Path(d) for d in args.data], Path(args.out),
+                             command, legs_onnx=legs_onnx)
+    elif arms_onnx:
         res = compose_orient(arms_onnx, leg_runs, [Path(d) for d in args.data], Path(args.out),
                              command)
     else:

@@ -7,8 +7,9 @@ validation clip ``slash_normal`` and on ``punch``), and so the elbow and wrist l
 inside the edge of the fisheye images. There the cameras would have seen them: near the edge
 of a downward view nothing of the body stands between the camera and the arm, which is why
 the undetected arm joints of the validation and comparison captures that the estimate puts
-within 20 degrees of the edge are the ones truly outside the view (docs/pipeline.md; the
-occluded ones, hidden behind the torso, lie 40 degrees and more inside it).
+within 20 degrees of the edge are all outside the view in truth or missed by the detector,
+none hidden (docs/pipeline.md); the hidden ones lie 20 to 40 degrees inside it (a few) and
+mostly deeper. The band, 30 degrees, was chosen on three validation sets.
 
 So :class:`ArmOutOfView`, each frame after the body fit, for each arm whose elbow and wrist
 were both left undetected (``BodyState.observed``):
@@ -50,9 +51,10 @@ _UP = np.array([0.0, 0.0, 1.0])
 class OutOfViewConfig:
     """:class:`ArmOutOfView`'s settings (egovip addition; docs/pipeline.md)."""
 
-    edge_band_deg: float = 20.0
+    edge_band_deg: float = 30.0
     """An undetected arm joint estimated in a field of view less than this far (degrees from
-    its edge) is taken to be outside it (0: off). Chosen on the validation captures."""
+    its edge) is taken to be outside it (0: off). Chosen on three validation sets
+    (docs/pipeline.md)."""
     max_turn_deg: float = 60.0
     """Largest turn of the upper arm."""
     step_deg: float = 1.0
