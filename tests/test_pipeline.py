@@ -257,6 +257,9 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
                  "--detections", str(det), "--no-shape", "--out-of-view-band", "0"]) == 0
     assert load_result(off).config["reconstructor"]["out_of_view"]["edge_band_deg"] == 0.0
+    raised = load_result(out).arm_raise_deg  # per frame and arm, what the step turned
+    assert raised.shape == (load_result(out).n_frames, 2)
+    assert ((raised >= 0) & (raised <= 60)).all() and not load_result(off).arm_raise_deg.any()
     capsys.readouterr()
     for method, value in (("ours", "-1"), ("ours", "inf"), ("ours8", "20")):
         assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),

@@ -357,6 +357,9 @@ class StepReport:
     t: float = 0.0
     arm_imu_weight: tuple[float, float] = (0.0, 0.0)
     """The share of the wrist tracker's elbow in each upper arm (l, r; ``WristTrackConfig``)."""
+    arm_raise_deg: tuple[float, float] = (0.0, 0.0)
+    """How far the out-of-view step raised each upper arm (l, r; degrees, 0: not moved;
+    ``OutOfViewConfig``)."""
 
 
 @dataclass
@@ -383,6 +386,7 @@ class Result:
     det_visible: np.ndarray | None = None
     det_conf: np.ndarray | None = None
     arm_imu_weight: np.ndarray | None = None
+    arm_raise_deg: np.ndarray | None = None
     stage_ms: dict[str, np.ndarray] = field(default_factory=dict)
     config: dict = field(default_factory=dict)
 
@@ -399,7 +403,7 @@ _RESULT_ARRAYS = {
 }
 _OPTIONAL_ARRAYS = {"pose": ("T", 31, 4, 4), "det_px": ("T", 2, sk.K, 2),
                     "det_visible": ("T", 2, sk.K), "det_conf": ("T", 2, sk.K),
-                    "arm_imu_weight": ("T", 2)}
+                    "arm_imu_weight": ("T", 2), "arm_raise_deg": ("T", 2)}
 
 
 def save_result(result: Result, path: str | Path) -> Path:
@@ -923,10 +927,12 @@ class Reconstructor:
             fused = state.joints_world.copy()  # BalanceConfig: quiet standing
             self.balance.step(state, imu_res.R_I[_ANKLE_SITES],
                               None if acc_used is None else acc_used[_ANKLE_SITES], lengths)
+        raise_deg = (0.0, 0.0)
         if self.out_of_view is not None and upper is not None:
             if fused is state.joints_world:  # OutOfViewConfig: not fed back either
                 fused = state.joints_world.copy()
             self.out_of_view.step(state, frame.T_world_head)
+            raise_deg = (float(self.out_of_view.turn_deg[0]), float(self.out_of_view.turn_deg[1]))
         timings["body_fit"] = (time.perf_counter() - t4) * 1e3
         self._state = state
         # the multi-view step's previous frame without the floor's hip move (and without
@@ -947,7 +953,7 @@ class Reconstructor:
             latency += float(getattr(frame.detection, "latency_ms", 0.0))
             timings["detector"] = float(getattr(frame.detection, "latency_ms", 0.0))
         self.report = StepReport(det, mv, imu_res, upper, timings, latency, float(frame.t),
-                                 arm_w)
+                                 arm_w, raise_deg)
         return state
 
     def _refeatured_step(self, x: np.ndarray, imu_res, acc: np.ndarray) -> np.ndarray:
@@ -1166,6 +1172,7 @@ class Reconstructor:
             det_visible=np.stack([np.asarray(d.visible, bool) for d in dets]),
             det_conf=np.stack([d.conf for d in dets]), stage_ms=stage_ms,
             arm_imu_weight=np.array([r.arm_imu_weight for r in reports], dtype=float),
+            arm_raise_deg=np.array([r.arm_raise_deg for r in reports], dtype=float),
             config={"reconstructor": cfg.to_dict(), "capture": str(capture.path),
                     "detector": getattr(self._detector, "name", None)})
 
