@@ -147,3 +147,34 @@ def test_the_view_test_is_the_cameras_in_fov_with_and_without_a_cropped_image():
             want |= c.in_fov((P - T[:3, 3]) @ T[:3, :3])
         assert np.array_equal(inside, want) and 0.2 < want.mean() < 0.95
         assert np.isfinite(margin[inside]).all() and (margin[~inside] == -np.inf).all()
+
+
+def test_eval_reports_the_arms_the_step_raised():
+    """``egovip eval``'s out-of-view line: the share of arm-frames raised, their mean turn, the
+    elbow and wrist errors there and elsewhere, and how many of them were outside in truth."""
+    from egovip.evaluate import FrameErrors, format_report, summarize
+
+    T = 10
+    pos = np.full((T, sk.K), 2.0)
+    cls = np.zeros((T, sk.K), int)
+    raise_deg = np.zeros((T, 2))
+    raise_deg[[2, 3], 0] = (10.0, 20.0)  # the left arm raised in frames 2 and 3
+    e, w = sk.J["l_elbow"], sk.J["l_wrist"]
+    pos[2, e], pos[2, w], pos[3, e], pos[3, w] = 4.0, 6.0, 8.0, 10.0
+    cls[2, [e, w]] = 2
+    cls[3, e] = 2
+    err = FrameErrors(position_cm=pos, joint_class=cls, orientation_deg=np.zeros((T, 8)),
+                      bone_class=np.zeros((T, 8), int), jerk_est=np.zeros(T - 3),
+                      jerk_gt=np.zeros(T - 3), latency_ms=np.full(T, 1.0), stage_ms={},
+                      arm_raise_deg=raise_deg)
+    rep = summarize(err)["arm_out_of_view"]
+    assert rep["arm_frames_fraction"] == pytest.approx(2 / 20)
+    assert rep["mean_turn_deg"] == pytest.approx(15.0)
+    assert rep["arm_joints_cm_raised"]["mean"] == pytest.approx(7.0)
+    assert rep["arm_joints_cm_raised"]["count"] == 4
+    assert rep["arm_joints_cm_other"]["mean"] == pytest.approx(2.0)
+    assert rep["raised_joints_outside_fraction"] == pytest.approx(3 / 4)
+    assert "out-of-view step raised an arm in 10.0 %" in format_report(summarize(err))
+    # a result without the array (older files, other methods) has no such entry
+    err.arm_raise_deg = None
+    assert "arm_out_of_view" not in summarize(err)

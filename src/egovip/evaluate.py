@@ -76,6 +76,8 @@ class FrameErrors:
         stage_ms: per-stage (T,) times, when the result has them.
         arm_imu_weight: (T, 2) the wrist tracker's share in the left and right upper arm
             (``ours``; ``WristTrackConfig``), None when the result has none.
+        arm_raise_deg: (T, 2) the out-of-view step's turn of the left and right upper arm
+            (``ours``; ``OutOfViewConfig``), None when the result has none.
     """
 
     position_cm: np.ndarray
@@ -87,6 +89,7 @@ class FrameErrors:
     latency_ms: np.ndarray
     stage_ms: dict[str, np.ndarray]
     arm_imu_weight: np.ndarray | None = None
+    arm_raise_deg: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -130,16 +133,17 @@ def frame_errors(groundtruth: dict, result, fps: float | None = None) -> FrameEr
                        jerk_est=_jerk(J, fps), jerk_gt=_jerk(gj, fps), latency_ms=lat,
                        stage_ms={k: np.asarray(v, float)
                                  for k, v in (getattr(result, "stage_ms", None) or {}).items()},
-                       arm_imu_weight=_arm_weight(result, T))
+                       arm_imu_weight=_arm_weight(result, T),
+                       arm_raise_deg=_arm_weight(result, T, "arm_raise_deg"))
 
 
-def _arm_weight(result, T: int) -> np.ndarray | None:
-    w = getattr(result, "arm_imu_weight", None)
+def _arm_weight(result, T: int, name: str = "arm_imu_weight") -> np.ndarray | None:
+    w = getattr(result, name, None)
     if w is None:
         return None
     w = np.asarray(w, float)
     if w.shape != (T, 2):
-        raise InputError("result", f"arm_imu_weight {w.shape} does not match {T} frames")
+        raise InputError("result", f"{name} {w.shape} does not match {T} frames")
     return w
 
 
@@ -160,6 +164,26 @@ def _arm_imu_report(errors: list[FrameErrors]) -> dict | None:
             "mean_weight": float(w[on].mean()) if on.any() else None,
             "arm_joints_cm_bridged": _stats(arm[on]),
             "arm_joints_cm_other": _stats(arm[~on])}
+
+
+def _arm_raise_report(errors: list[FrameErrors]) -> dict | None:
+    """Where the out-of-view step raised an arm: the share of arm-frames, the mean turn
+    there, the elbow and wrist errors (cm) in those arm-frames and in the others, and the
+    share of the moved joints that are outside the field of view in truth."""
+    if any(e.arm_raise_deg is None for e in errors):
+        return None
+    a = np.concatenate([e.arm_raise_deg for e in errors])  # (T, 2)
+    pos = np.concatenate([e.position_cm for e in errors])
+    cls = np.concatenate([e.joint_class for e in errors])
+    arm = np.stack([pos[:, list(j)] for j in _ARM_JOINTS], axis=1)  # (T, 2 arms, 2 joints)
+    arm_cls = np.stack([cls[:, list(j)] for j in _ARM_JOINTS], axis=1)
+    on = a > 0
+    return {"arm_frames_fraction": float(on.mean()),
+            "mean_turn_deg": float(a[on].mean()) if on.any() else None,
+            "arm_joints_cm_raised": _stats(arm[on]),
+            "arm_joints_cm_other": _stats(arm[~on]),
+            "raised_joints_outside_fraction": (float(np.mean(arm_cls[on] == OUTSIDE))
+                                               if on.any() else None)}
 
 
 def _finite_mean(x: np.ndarray) -> float | None:
@@ -232,6 +256,9 @@ def summarize(errors: list[FrameErrors] | FrameErrors, method: str = "",
     arm_imu = _arm_imu_report(errors)
     if arm_imu is not None:
         report["arm_imu"] = arm_imu
+    arm_raise = _arm_raise_report(errors)
+    if arm_raise is not None:
+        report["arm_out_of_view"] = arm_raise
     if clips is not None:
         report["clips"] = list(clips)
     return report
@@ -319,6 +346,15 @@ def format_report(report: dict, per_joint: bool = True) -> str:
         out.append(f"wrist IMUs bridged an arm in {100 * arm['arm_frames_fraction']:.1f} % of "
                    f"arm-frames (mean share {arm['mean_weight']:.2f}): its elbow and wrist "
                    f"{b['mean']:.2f} cm off there{other}")
+    up = report.get("arm_out_of_view")
+    if up is not None and up["mean_turn_deg"] is not None:
+        r, o = up["arm_joints_cm_raised"], up["arm_joints_cm_other"]
+        other = f", {o['mean']:.2f} cm elsewhere" if o["mean"] is not None else ""
+        out.append(f"out-of-view step raised an arm in {100 * up['arm_frames_fraction']:.1f} % "
+                   f"of arm-frames (mean turn {up['mean_turn_deg']:.1f} deg): its elbow and "
+                   f"wrist {r['mean']:.2f} cm off there{other}; "
+                   f"{100 * up['raised_joints_outside_fraction']:.0f} % of them outside the "
+                   "view in truth")
     return "\n".join(out) + "\n"
 
 
