@@ -151,14 +151,20 @@ def _arm_weight(result, T: int, name: str = "arm_imu_weight") -> np.ndarray | No
 _ARM_JOINTS = ((sk.J["l_elbow"], sk.J["l_wrist"]), (sk.J["r_elbow"], sk.J["r_wrist"]))
 
 
+def _arm_joints(errors: list[FrameErrors], name: str) -> np.ndarray:
+    """(T, 2 arms, 2 joints) of a per-joint (T, 13) field of the pooled errors: each arm's
+    elbow and wrist."""
+    v = np.concatenate([getattr(e, name) for e in errors])
+    return np.stack([v[:, list(j)] for j in _ARM_JOINTS], axis=1)
+
+
 def _arm_imu_report(errors: list[FrameErrors]) -> dict | None:
     """Where the wrist tracker moved an arm: the share of arm-frames, its mean weight there,
     and the elbow and wrist errors (cm) in those arm-frames and in the others."""
     if any(e.arm_imu_weight is None for e in errors):
         return None
     w = np.concatenate([e.arm_imu_weight for e in errors])  # (T, 2)
-    pos = np.concatenate([e.position_cm for e in errors])
-    arm = np.stack([pos[:, list(j)] for j in _ARM_JOINTS], axis=1)  # (T, 2 arms, 2 joints)
+    arm = _arm_joints(errors, "position_cm")
     on = w > 0
     return {"arm_frames_fraction": float(on.mean()),
             "mean_weight": float(w[on].mean()) if on.any() else None,
@@ -173,10 +179,7 @@ def _arm_raise_report(errors: list[FrameErrors]) -> dict | None:
     if any(e.arm_raise_deg is None for e in errors):
         return None
     a = np.concatenate([e.arm_raise_deg for e in errors])  # (T, 2)
-    pos = np.concatenate([e.position_cm for e in errors])
-    cls = np.concatenate([e.joint_class for e in errors])
-    arm = np.stack([pos[:, list(j)] for j in _ARM_JOINTS], axis=1)  # (T, 2 arms, 2 joints)
-    arm_cls = np.stack([cls[:, list(j)] for j in _ARM_JOINTS], axis=1)
+    arm, arm_cls = _arm_joints(errors, "position_cm"), _arm_joints(errors, "joint_class")
     on = a > 0
     return {"arm_frames_fraction": float(on.mean()),
             "mean_turn_deg": float(a[on].mean()) if on.any() else None,
@@ -339,22 +342,22 @@ def format_report(report: dict, per_joint: bool = True) -> str:
             f"{k} {v['median']:.2f}" for k, v in report["stage_ms"].items()))
     frac = report["class_fraction"]
     out.append("joint classes: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in frac.items()))
+    def arm_line(what: str, rep: dict, acted: str, detail: str, tail: str = "") -> str:
+        here, other = rep[f"arm_joints_cm_{acted}"], rep["arm_joints_cm_other"]
+        rest = f", {other['mean']:.2f} cm elsewhere" if other["mean"] is not None else ""
+        return (f"{what} an arm in {100 * rep['arm_frames_fraction']:.1f} % of arm-frames "
+                f"({detail}): its elbow and wrist {here['mean']:.2f} cm off there{rest}{tail}")
+
     arm = report.get("arm_imu")
     if arm is not None and arm["mean_weight"] is not None:
-        b, o = arm["arm_joints_cm_bridged"], arm["arm_joints_cm_other"]
-        other = f", {o['mean']:.2f} cm elsewhere" if o["mean"] is not None else ""
-        out.append(f"wrist IMUs bridged an arm in {100 * arm['arm_frames_fraction']:.1f} % of "
-                   f"arm-frames (mean share {arm['mean_weight']:.2f}): its elbow and wrist "
-                   f"{b['mean']:.2f} cm off there{other}")
+        out.append(arm_line("wrist IMUs bridged", arm, "bridged",
+                            f"mean share {arm['mean_weight']:.2f}"))
     up = report.get("arm_out_of_view")
     if up is not None and up["mean_turn_deg"] is not None:
-        r, o = up["arm_joints_cm_raised"], up["arm_joints_cm_other"]
-        other = f", {o['mean']:.2f} cm elsewhere" if o["mean"] is not None else ""
-        out.append(f"out-of-view step raised an arm in {100 * up['arm_frames_fraction']:.1f} % "
-                   f"of arm-frames (mean turn {up['mean_turn_deg']:.1f} deg): its elbow and "
-                   f"wrist {r['mean']:.2f} cm off there{other}; "
-                   f"{100 * up['raised_joints_outside_fraction']:.0f} % of them outside the "
-                   "view in truth")
+        out.append(arm_line("out-of-view step raised", up, "raised",
+                            f"mean turn {up['mean_turn_deg']:.1f} deg",
+                            f"; {100 * up['raised_joints_outside_fraction']:.0f} % of them "
+                            "outside the view in truth"))
     return "\n".join(out) + "\n"
 
 

@@ -434,9 +434,11 @@ def compose_limb_split_onnx(arms_path: str | Path, legs_path: str | Path, path: 
             n.input[:] = ["x" if name == prefix + "x" else name for name in n.input]
         nodes += list(m.graph.node)
         inits += list(m.graph.initializer)
-    # the output of each part: a split part's own branch for that limb group, else its y
-    outs = [prefix + (prefix + "y" if "limbs" in meta else "y")
-            for _, meta, prefix in models]
+    # the output of each part: a split part's own branch for that limb group (when its graph
+    # has it, as compose_limb_split_onnx names it), else its y
+    produced = {o for n in nodes for o in n.output}
+    outs = [prefix + prefix + "y" if "limbs" in meta and prefix + prefix + "y" in produced
+            else prefix + "y" for _, meta, prefix in models]
     mask = np.zeros(N_OUTPUTS, np.float32)
     mask[THIGH_OUTPUTS] = 1.0
     inits += [numpy_helper.from_array(mask, "split/thigh_mask"),
