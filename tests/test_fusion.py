@@ -893,6 +893,7 @@ def test_a_single_slow_frame_in_mid_swing_is_not_a_zero_velocity_instant():
     up = R_W.T @ [0.0, 0.0, 1.0]
 
     def error_at(t_end, **kw):
+        kw.setdefault("cycle_match_deg", 0.0)  # the zero-velocity instants alone
         calib = ImuCalibration(rig.imus, ImuCalibConfig(**kw), fps=fps)
         for t in range(t_end + 1):
             calib.step(R_I[t], acc=acc[t])
@@ -926,11 +927,150 @@ def test_still_settings_and_state_round_trip(tmp_path):
     np.testing.assert_array_equal(d._z_closed, c._z_closed)
     assert d._z_open_n == -1  # the open interval is not continued across a gap
     old = {k: v for k, v in state.items()  # an older file
-           if k not in ("gs_sum", "gs_n", "z_closed", "z_closed_n")}
+           if k not in ("gs_sum", "gs_n", "z_closed", "z_closed_n", "c_sum", "c_n")}
     e = ImuOffsetCalibrator(ImuCalibConfig(k=8))
     e.load_state_dict(old)
     assert e._gs_n == 0 and np.all(e._gs_sum == 0)
     assert e._z_open_n == -1 and e._z_closed_n == 0 and np.all(e._z_closed == 0)
+    assert e._c_n == 0 and np.all(e._c_sum == 0)
+
+
+def _running_shin(T: int, fps: float, R_W: np.ndarray, period: int = 21):
+    """A shin that never stands still: it swings +-0.6 rad about x with a period of
+    ``period`` frames while its forward speed swings about 3 m/s, ``3 + 3 cos`` (never zero),
+    in step. Velocities telescope (``a = dv fps``), so any whole number of periods integrates
+    the world acceleration to zero exactly. Returns (R_I, acc) of the sensor, offset R^W."""
+    k = np.arange(T + 1)
+    w = 2 * np.pi / period
+    v = 3.0 + 3.0 * np.cos(w * k)
+    a = np.diff(v) * fps  # frames 1..T
+    theta = 0.6 * np.sin(w * k[1:])
+    R_ws = geo.rotvec_to_matrix(np.outer(theta, [1.0, 0.0, 0.0]))
+    f_world = np.stack([np.zeros(T), a, np.full(T, 9.81)], axis=1)
+    acc = np.einsum("tji,tj->ti", R_ws, f_world)
+    R_I = np.einsum("ji,tjk->tik", R_W, R_ws)
+    return R_I, acc
+
+
+def test_gait_cycle_closures_give_gravity_where_a_run_never_stands_still():
+    """ImuCalibConfig.cycle_match_deg: a running shin (offset R^W tilted 15 degrees) has no
+    zero-velocity instant. The running mean of its specific force carries the velocity
+    change since the first frame (degrees off at any time that is not a whole number of
+    strides); once the shin is back at the orientation (and lagged orientation) of a frame
+    one stride earlier, the interval between them integrates to gravity exactly. Only the
+    ``still_bones`` sensors get closures: the same signals on a wrist keep the running mean."""
+    from egovip.fusion.imu_calib import CycleClosure, ImuCalibConfig, ImuCalibration
+    from egovip.rig.headset import default_rig
+
+    fps, T = 30.0, 60
+    rig = default_rig(imus=4)
+    bones = [m.bone for m in rig.imus]
+    leg, wrist = bones.index("l_lower_leg"), bones.index("l_forearm")
+    R_W = geo.rotvec_to_matrix(np.array([np.radians(15.0), 0.0, 0.0]))
+    up = R_W.T @ [0.0, 0.0, 1.0]
+    R1, a1 = _running_shin(T, fps, R_W)
+    R_I = np.tile(np.eye(3), (T, 4, 1, 1))
+    acc = np.tile([0.0, 0.0, 9.81], (T, 4, 1))
+    R_I[:, leg], acc[:, leg] = R1, a1
+    R_I[:, wrist], acc[:, wrist] = R1, a1
+
+    def errors(**kw):
+        calib = ImuCalibration(rig.imus, ImuCalibConfig(**kw), fps=fps)
+        out = []
+        for t in range(T):
+            calib.step(R_I[t], acc=acc[t])
+            g = [c.gravity_direction for c in calib.calibrators]
+            out.append([np.nan if g[i] is None else
+                        np.degrees(np.arccos(np.clip(g[i] @ up, -1.0, 1.0))) for i in (leg, wrist)])
+        return np.array(out), calib
+
+    on, calib = errors(cycle_min_samples=1)
+    off, _ = errors(cycle_match_deg=0.0)
+    assert calib.calibrators[leg]._z_closed_n == 0  # no zero-velocity interval: a run
+    assert calib.calibrators[wrist]._c_n == 0 and calib.calibrators[leg]._c_n > 0
+    first = 21  # the first frame one period after a frame that has a lagged orientation
+    assert np.all(on[first + 3:, 0] < 1e-4)  # exact to rounding, once a lagged match exists
+    assert np.nanmax(off[first + 3:, 0]) > 3.0  # the running mean is degrees off
+    np.testing.assert_allclose(on[:, 1], off[:, 1])  # the wrist: unchanged
+    # the closure finder alone, over 300 frames (its buffers wrap at 128): whole periods
+    # apart, nothing shorter than min_s, and the sums those of the intervals
+    T2 = 300
+    R2, a2 = _running_shin(T2, fps, R_W)
+    f_g = np.einsum("tij,tj->ti", R2, a2)
+    C = np.cumsum(f_g, axis=0)
+    cc = CycleClosure(fps, 10.0, 0.1, 0.4, 2.0)
+    found = []
+    for t in range(T2):
+        sums, n = cc.step(R2[t][None], f_g[t][None])
+        found.append(int(n[0]))
+        if n[0]:
+            np.testing.assert_allclose(sums[0], C[t] - C[t - n[0]], atol=1e-9)
+    assert all(n == 0 for n in found[:first + 3]) and found[first + 3] == 21
+    assert all(n in (21, 42) for n in found[first + 3:])
+    with pytest.raises(InputError, match=r"ImuCalibConfig\.cycle_min_s"):
+        ImuCalibConfig(cycle_min_s=3.0)
+    for kw in ({"cycle_match_deg": -1.0}, {"cycle_min_samples": -1}, {"stride_weight": np.nan},
+               {"stride_min_m": True}):
+        with pytest.raises(InputError, match=r"ImuCalibConfig\.(cycle|stride)") as e:
+            ImuCalibConfig(**kw)
+        assert "\n" not in str(e.value)
+
+
+def test_a_stride_gives_the_heading_that_gravity_leaves_open():
+    """ImuCalibConfig.stride_weight: a foot's sensor whose offset R^W is a 20-degree yaw
+    (gravity says nothing of it) walks four strides along a world direction 30 degrees off
+    the x axis, standing between them; the neck moves steadily along the same line. The
+    displacement between two zero-velocity instants is the double integral of the specific
+    force less its own mean, exact whatever the tilt; its horizontal direction against the
+    neck's is the heading. Without the pair R^W keeps its prior's heading (20 degrees
+    off); with it, after four strides, under 3."""
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuOffsetCalibrator
+
+    fps = 30.0
+    dt = 1.0 / fps
+    R_W = geo.rotvec_to_matrix(np.array([0.0, 0.0, np.radians(20.0)]))
+    R_tilt = geo.rotvec_to_matrix(np.array([0.0, np.radians(10.0), 0.0]))
+    R_W = R_W @ R_tilt  # a tilt as well: the stride's integral must not depend on it
+    u = np.array([np.cos(np.radians(30.0)), np.sin(np.radians(30.0)), 0.0])
+    swing = 3.0 * np.sin(np.pi * np.arange(1, 16) / 15) ** 2
+    speed = np.concatenate([np.zeros(10)] + [np.concatenate([swing, np.zeros(10)])] * 4)
+    still = speed == 0
+    T = len(speed)
+    a = np.diff(np.concatenate([[0.0], speed])) * fps
+    f_global = np.array([R_W.T @ (ak * u + [0.0, 0.0, 9.81]) for ak in a])
+    foot = np.cumsum(speed[:, None] * u * dt, axis=0)
+    neck = np.arange(T)[:, None] * (foot[-1] / T) + [0.0, 0.0, 1.5]
+
+    def heading_err(c):
+        x = c.R_W @ R_W.T @ [1.0, 0.0, 0.0]
+        return abs(np.degrees(np.arctan2(x[1], x[0])))
+
+    def run(cfg):
+        c = ImuOffsetCalibrator(cfg)
+        checked = 0
+        for t in range(T):
+            if still[t] and c._z_open_n >= 2 and not still[t - 1]:  # an interval about to close
+                c._z_open += f_global[t]  # what add_gravity does first, then undone
+                c._z_open_n += 1
+                c._z_open1 += c._z_open_n * f_global[t]
+                d = c.stride_displacement(dt)
+                np.testing.assert_allclose(R_W @ d, foot[t] - foot[t - c._z_open_n], atol=1e-9)
+                c._z_open1 -= c._z_open_n * f_global[t]
+                c._z_open -= f_global[t]
+                c._z_open_n -= 1
+                checked += 1
+            c.add_gravity(f_global[t], still=bool(still[t]), ref_world=neck[t], dt=dt)
+        return c, checked
+
+    on, checked = run(ImuCalibConfig(still_weight=0.0))
+    off, _ = run(ImuCalibConfig(still_weight=0.0, stride_weight=0.0))
+    assert checked == 4 and on.n_strides == 4 and off.n_strides == 0
+    assert heading_err(off) > 15.0 and heading_err(on) < 3.0
+    # a step on the spot (the neck does not move) gives no pair
+    c = ImuOffsetCalibrator(ImuCalibConfig(still_weight=0.0))
+    for t in range(T):
+        c.add_gravity(f_global[t], still=bool(still[t]), ref_world=neck[0], dt=dt)
+    assert c.n_strides == 0
 
 
 def test_stillness_test_counts_frames_in_a_row_per_sensor():

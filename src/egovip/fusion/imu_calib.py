@@ -156,6 +156,48 @@ class ImuCalibConfig:
     gravity leaves open; seen samples (weight 1 each) override it."""
     hinge_bones: tuple[str, ...] = ("l_thigh", "r_thigh", "l_lower_leg", "r_lower_leg")
     """Bones that get the hinge pair."""
+    cycle_match_deg: float = 10.0
+    """egovip addition (0: off): gait-cycle closures for the gravity pair of the
+    ``still_bones`` sensors, which a run never holds still (no zero-velocity instant). A
+    shin that is back at the orientation it had one cycle earlier, and was so
+    ``cycle_lag_s`` before as well (the same phase of the swing, not its way back), moves as
+    it did then: periodic gait repeats the sensor's velocity with its orientation. Between
+    two such instants the world acceleration integrates to zero, as between two instants at
+    rest, so the sum of ``R^I acc`` over the interval is gravity. At each frame the best
+    match in the last ``cycle_min_s`` to ``cycle_max_s`` is taken if both angles are under
+    this; the intervals' sums join the zero-velocity intervals' once they hold
+    ``cycle_min_samples``. Needs the frame rate."""
+    cycle_lag_s: float = 0.1
+    """The second orientation compared, this long before each instant."""
+    cycle_min_s: float = 0.4
+    """Shortest interval of a closure (shorter: the shin has not gone round its cycle)."""
+    cycle_max_s: float = 2.0
+    """Longest interval searched for a closure."""
+    cycle_min_samples: int = 30
+    """Samples the closures must hold before their sum is the gravity pair."""
+    cycle_acc_tol: float = 0.0
+    """If > 0, a closure also needs the specific force in the sensor frame at both compared
+    instants to match within this (m/s^2): the same swing, not a larger or smaller one."""
+    stride_weight: float = 3.0
+    """egovip addition (0: off): the heading pair of a stride. Between two zero-velocity
+    instants of a ``still_bones`` sensor (``zupt_frames``) its velocity is zero at both
+    ends, so its displacement is the double integral of ``R^I acc`` minus the interval's own
+    mean (the sensor's global-frame gravity, eq. of ``zupt_min_samples``), whatever the
+    tilt of ``R^W``: ``d^I = dt^2 (m N (N + 1) / 2 - sum_i i f_i)`` over the N samples
+    ``f_i``, ``m`` their mean. A planted foot's sensor moves one stride between two stances;
+    the body moves the same way, and the fused neck (always seen) is where the world frame
+    measures it. The two horizontal directions, ``d^I`` (projected by the gravity
+    direction) and the neck's displacement over the same interval, are one axis pair of
+    this weight: heading only, like the hinge pair, but from where the foot went rather
+    than how the pelvis faces. Needs the frame rate and the fused neck."""
+    stride_min_m: float = 0.2
+    """Horizontal displacement the sensor and the neck must each have moved in the interval
+    for its stride pair (a weight shift or a step on the spot gives no direction)."""
+    stride_max_s: float = 2.0
+    """Longest interval (s) that gives a stride pair: a longer one is not one step."""
+    stride_max_angle_deg: float = 60.0
+    """A stride pair whose two directions, with the current ``R^W``, are further apart than
+    this is left out (a step across the body's path, a turn on the spot)."""
 
     def __post_init__(self) -> None:
         if self.k < 2:
@@ -169,10 +211,21 @@ class ImuCalibConfig:
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
                                            and v >= 0):
                 raise InputError(f"ImuCalibConfig.{name}", f"must be a number >= 0, got {v!r}")
-        v = self.zupt_min_samples
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise InputError("ImuCalibConfig.zupt_min_samples",
-                             f"must be an integer >= 0, got {v!r}")
+        for name in ("zupt_min_samples", "cycle_min_samples"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise InputError(f"ImuCalibConfig.{name}", f"must be an integer >= 0, got {v!r}")
+        if self.cycle_match_deg > 0 and not self.cycle_min_s < self.cycle_max_s:
+            raise InputError("ImuCalibConfig.cycle_min_s",
+                             f"must be less than cycle_max_s ({self.cycle_max_s}), "
+                             f"got {self.cycle_min_s}")
+        for name in ("stride_weight", "stride_min_m", "stride_max_s", "stride_max_angle_deg",
+                     "cycle_match_deg", "cycle_lag_s", "cycle_min_s", "cycle_max_s",
+                     "cycle_acc_tol"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
+                                           and v >= 0):
+                raise InputError(f"ImuCalibConfig.{name}", f"must be a number >= 0, got {v!r}")
         for name in ("still_frames", "still_fade_samples", "zupt_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -180,6 +233,13 @@ class ImuCalibConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _finite_or_none(p) -> np.ndarray | None:
+    if p is None:
+        return None
+    p = np.array(p, dtype=float)
+    return p if p.shape == (3,) and np.all(np.isfinite(p)) else None
 
 
 def inertial_direction(R_I: np.ndarray, R_bone_sensor: np.ndarray) -> np.ndarray:
@@ -229,6 +289,11 @@ class ImuOffsetCalibrator:
         self._z_open_n = -1  # samples in it; -1: no instant yet (this capture or since a load)
         self._z_closed = np.zeros(3)  # sum over the closed intervals (zupt_min_samples)
         self._z_closed_n = 0
+        self._c_sum = np.zeros(3)  # sum over the gait-cycle closures (cycle_match_deg)
+        self._c_n = 0
+        self._z_open1 = np.zeros(3)  # sum of i f_i over the open interval (stride_weight)
+        self._z_ref0: np.ndarray | None = None  # the world reference at its first instant
+        self.n_strides = 0  # stride pairs used
         self._B_hinge = np.zeros((3, 3))
         self._hinge_w = 0.0
         self._dirty = False
@@ -236,11 +301,14 @@ class ImuOffsetCalibrator:
         self._spread: float | None = None
 
     # -- state ----------------------------------------------------------------------------
-    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge", "_gs_sum", "_z_closed")
-    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n", "_z_closed_n")
+    _ARRAYS = ("_x", "_w", "_D", "_R_W", "_H", "_g_sum", "_B_hinge", "_gs_sum", "_z_closed",
+               "_c_sum")
+    _SCALARS = ("_n", "_g_n", "_hinge_w", "n_samples", "n_merged", "_gs_n", "_z_closed_n",
+                "_c_n")
     #: state added after files were written: a file without it starts them afresh
     _OPTIONAL: ClassVar[dict] = {"_gs_sum": (0.0, 0.0, 0.0), "_gs_n": 0,
-                                 "_z_closed": (0.0, 0.0, 0.0), "_z_closed_n": 0}
+                                 "_z_closed": (0.0, 0.0, 0.0), "_z_closed_n": 0,
+                                 "_c_sum": (0.0, 0.0, 0.0), "_c_n": 0}
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything algorithm 1 has learnt (clusters, gravity and hinge sums, the offset), as
@@ -256,7 +324,8 @@ class ImuOffsetCalibrator:
     def load_state_dict(self, state: dict, source: str = "calibration state") -> None:
         k = self.config.k
         shapes = {"_x": (k, 6), "_w": (k,), "_D": (k, k), "_R_W": (3, 3), "_H": (3, 3),
-                  "_g_sum": (3,), "_B_hinge": (3, 3), "_gs_sum": (3,), "_z_closed": (3,)}
+                  "_g_sum": (3,), "_B_hinge": (3, 3), "_gs_sum": (3,), "_z_closed": (3,),
+                  "_c_sum": (3,)}
         state = {**{a.lstrip("_"): v for a, v in self._OPTIONAL.items()}, **state}
         try:
             arrays = {a: np.array(state[a.lstrip("_")], dtype=float) for a in self._ARRAYS}
@@ -276,9 +345,10 @@ class ImuOffsetCalibrator:
             raise InputError(source, f"cluster count {scalars['_n']} is not in [0, {k}]")
         for a, v in arrays.items():
             setattr(self, a, v)
-        for a in ("_n", "_g_n", "_gs_n", "n_samples", "n_merged", "_z_closed_n"):
+        for a in ("_n", "_g_n", "_gs_n", "n_samples", "n_merged", "_z_closed_n", "_c_n"):
             setattr(self, a, int(scalars[a]))
         self._z_open, self._z_open_n = np.zeros(3), -1  # the next interval starts afresh
+        self._z_open1, self._z_ref0 = np.zeros(3), None
         self._hinge_w = float(scalars["_hinge_w"])
         n = self._n
         self._tree = cKDTree(self._x[:n]) if self.config.nn == "kdtree" and n else None
@@ -402,12 +472,15 @@ class ImuOffsetCalibrator:
         return merged
 
     def add_gravity(self, f_global: np.ndarray, still: bool = False,
-                    zero_velocity: bool | None = None) -> None:
+                    zero_velocity: bool | None = None, ref_world: np.ndarray | None = None,
+                    dt: float | None = None) -> None:
         """Add one accelerometer sample: the specific force in the sensor's global frame,
         ``R^I acc`` (m/s^2); its running mean is the pair of ``gravity_weight``. A ``still``
         sample also goes into the still samples' sum (``gravity_direction``); a
         ``zero_velocity`` one (default: ``still``) ends a zero-velocity interval
-        (``zupt_min_samples``)."""
+        (``zupt_min_samples``) and, with ``ref_world`` (this frame's world position of a
+        body point, the fused neck) and the sample period ``dt``, may give a stride pair
+        (``stride_weight``)."""
         zero_velocity = still if zero_velocity is None else zero_velocity
         f = np.asarray(f_global, dtype=float)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
@@ -423,15 +496,65 @@ class ImuOffsetCalibrator:
             if self._z_open_n >= 0:  # inside an interval
                 self._z_open += f
                 self._z_open_n += 1
+                self._z_open1 += self._z_open_n * f
                 if zero_velocity:  # closes it: v(now) - v(last instant) = 0
+                    if self.config.stride_weight > 0:
+                        self._stride_pair(ref_world, dt)
                     self._z_closed = self._z_closed + self._z_open
                     self._z_closed_n += self._z_open_n
                     self._z_open, self._z_open_n = np.zeros(3), 0  # and starts the next
+                    self._z_open1 = np.zeros(3)
+                    self._z_ref0 = _finite_or_none(ref_world)
                     self._dirty = True
             elif zero_velocity:  # the first instant: an interval starts here
                 self._z_open, self._z_open_n = np.zeros(3), 0
+                self._z_open1 = np.zeros(3)
+                self._z_ref0 = _finite_or_none(ref_world)
         if self._gravity_count() >= self.config.gravity_min_samples:
             self._dirty = True
+
+    def add_cycle(self, f_sum: np.ndarray, n: int) -> None:
+        """Add a gait-cycle closure (``cycle_match_deg``): the sum of ``R^I acc`` over an
+        interval of ``n`` samples whose ends move alike."""
+        f_sum = np.asarray(f_sum, dtype=float)
+        if n <= 0 or f_sum.shape != (3,) or not np.all(np.isfinite(f_sum)):
+            return
+        self._c_sum = self._c_sum + f_sum
+        self._c_n += int(n)
+        self._dirty = True
+
+    def stride_displacement(self, dt: float) -> np.ndarray | None:
+        """The open interval's displacement in the sensor's global frame (m), were it to close
+        now at rest: ``dt^2 (m N (N + 1) / 2 - sum_i i f_i)`` (``stride_weight``)."""
+        N = self._z_open_n
+        if N < 2:
+            return None
+        m = self._z_open / N
+        return dt * dt * (m * (N * (N + 1) / 2.0) - self._z_open1)
+
+    def _stride_pair(self, ref_world: np.ndarray | None, dt: float | None) -> None:
+        """The closing interval's stride pair (``stride_weight``), if it is one."""
+        cfg = self.config
+        ref1 = _finite_or_none(ref_world)
+        N = self._z_open_n
+        if ref1 is None or self._z_ref0 is None or not dt or N * dt > cfg.stride_max_s:
+            return
+        d_I = self.stride_displacement(dt)
+        if d_I is None:
+            return
+        u = self._z_open / np.linalg.norm(self._z_open)  # this interval's up
+        h_I = d_I - np.dot(d_I, u) * u
+        h_W = ref1 - self._z_ref0
+        h_W[2] = 0.0
+        n_I, n_W = np.linalg.norm(h_I), np.linalg.norm(h_W)
+        if n_I < cfg.stride_min_m or n_W < cfg.stride_min_m:
+            return
+        h_I, h_W = h_I / n_I, h_W / n_W
+        c = float(np.dot(self.R_W @ h_I, h_W))
+        if c < math.cos(math.radians(cfg.stride_max_angle_deg)):
+            return
+        self.add_axis_pair(h_I, h_W, cfg.stride_weight)
+        self.n_strides += 1
 
     def _still_share(self) -> float:
         """The still samples' extra weight now: ``still_weight``, fading linearly to 0 as
@@ -466,11 +589,15 @@ class ImuOffsetCalibrator:
         still_weight`` times at first; their extra weight fades out as the plain mean, which
         converges to gravity over any bounded motion, gathers ``still_fade_samples``. Once a
         zero-velocity interval of ``zupt_min_samples`` is closed, its direction instead."""
-        zm = self.config.zupt_min_samples
+        zm, cm = self.config.zupt_min_samples, self.config.cycle_min_samples
+        S = np.zeros(3)
         if zm > 0 and self._z_closed_n >= zm:
-            n = np.linalg.norm(self._z_closed)
-            if n > 0:
-                return self._z_closed / n
+            S = S + self._z_closed
+        if self._c_n >= max(cm, 1):  # gait-cycle closures (cycle_match_deg)
+            S = S + self._c_sum
+        n = np.linalg.norm(S)
+        if n > 0:
+            return S / n
         if self._gravity_count() < self.config.gravity_min_samples:
             return None
         g = self._g_sum + self._still_share() * self._gs_sum
@@ -587,6 +714,75 @@ class StillnessTest:
         return np.zeros(0, int) if self._run is None else self._run.copy()
 
 
+class CycleClosure:
+    """Gait-cycle closures of S sensors (``ImuCalibConfig.cycle_match_deg``): at each frame,
+    for every sensor, the earlier frame ``t0`` in the last ``min_frames`` to ``max_frames``
+    whose reported orientation is closest to this frame's, judged by the larger of two
+    angles: ``R^I(t0)`` against ``R^I(t)`` and ``R^I(t0 - lag)`` against ``R^I(t - lag)``.
+    If that is under ``match_deg``, the specific-force sum over ``(t0, t]`` and its length
+    are returned for that sensor. The history is the last ``max_frames + lag + 1``
+    orientations and running sums, in buffers of twice that length allocated once."""
+
+    def __init__(self, fps: float, match_deg: float, lag_s: float, min_s: float,
+                 max_s: float, acc_tol: float = 0.0) -> None:
+        self.acc_tol = float(acc_tol)
+        self.fps = float(fps)
+        self.lag = max(1, round(lag_s * fps))
+        self.min_frames = max(1, round(min_s * fps))
+        self.max_frames = max(self.min_frames + 1, round(max_s * fps))
+        self.cos_half = math.cos(math.radians(match_deg) / 2.0)  # of the half angle
+        self.reset()
+
+    def reset(self) -> None:
+        self._n = 0  # frames in the buffers (preallocated at the first step)
+        self._R = self._C = self._A = None
+
+    def step(self, R_I: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(S, 3, 3) orientations, (S, 3) specific forces (same frame as ``R_I``) ->
+        ((S, 3) interval sums, (S,) interval lengths, 0 where no closure)."""
+        R_I = np.asarray(R_I, dtype=float)
+        f = np.asarray(f, dtype=float)
+        S = len(R_I)
+        keep = self.max_frames + self.lag + 1
+        if self._R is None or self._R.shape[1] != S:
+            cap = 2 * keep  # the last `keep` frames move to the front when it is full
+            self._R, self._C, self._A = (np.zeros((cap, S, 3, 3)), np.zeros((cap, S, 3)),
+                                         np.zeros((cap, S, 3)))
+            self._n = 0
+        if self._n == len(self._R):
+            for buf in (self._R, self._C, self._A):
+                buf[:keep - 1] = buf[self._n - keep + 1:self._n]
+            self._n = keep - 1
+        t = self._n
+        self._R[t] = R_I
+        self._C[t] = f if t == 0 else self._C[t - 1] + f
+        self._A[t] = np.einsum("sji,sj->si", R_I, f)
+        self._n += 1
+        sums, n = np.zeros((S, 3)), np.zeros(S, int)
+        base = max(0, self._n - keep)
+        lo, hi = max(base + self.lag, t - self.max_frames), t - self.min_frames
+        if hi < lo:
+            return sums, n
+        R = self._R
+        # the rotation angle from the trace: cos(a / 2)^2 = (1 + tr(A^T B)) / 4
+        c0 = np.einsum("ksij,sij->ks", R[lo:hi + 1], R[t])
+        cl = np.einsum("ksij,sij->ks", R[lo - self.lag:hi + 1 - self.lag], R[t - self.lag])
+        worst = np.minimum(c0, cl)
+        k = np.argmax(worst, axis=0)
+        best = worst[k, np.arange(S)]
+        ok = (1.0 + best) / 4.0 >= self.cos_half ** 2
+        A = self._A
+        for s in np.flatnonzero(ok):
+            t0 = lo + int(k[s])
+            if self.acc_tol > 0 and not (
+                    np.linalg.norm(A[t0, s] - A[t, s]) <= self.acc_tol
+                    and np.linalg.norm(A[t0 - self.lag, s] - A[t - self.lag, s]) <= self.acc_tol):
+                continue
+            sums[s] = self._C[t, s] - self._C[t0, s]
+            n[s] = t - t0
+        return sums, n
+
+
 class ImuCalibration:
     """The calibration of every sensor of the rig (paper 4.4): one
     :class:`ImuOffsetCalibrator` per IMU, fed with visual directions from the fused joints.
@@ -625,12 +821,18 @@ class ImuCalibration:
         self._stillness = (StillnessTest(fps, cfg.still_rate_rad_s, cfg.still_acc_m_s2, 1)
                            if fps is not None and self._still_ok.any()
                            and (cfg.still_weight > 0 or cfg.zupt_min_samples > 0) else None)
+        self._cycles = (CycleClosure(fps, cfg.cycle_match_deg, cfg.cycle_lag_s,
+                                     cfg.cycle_min_s, cfg.cycle_max_s, cfg.cycle_acc_tol)
+                        if fps is not None and self._still_ok.any() and cfg.cycle_match_deg > 0
+                        and cfg.gravity_weight > 0 else None)
 
     def reset(self) -> None:
         for c in self.calibrators:
             c.reset()
         if self._stillness is not None:
             self._stillness.reset()
+        if self._cycles is not None:
+            self._cycles.reset()
 
     def save(self, path: str | Path) -> Path:
         """Write what every sensor's calibration has learnt (``egovip reconstruct
@@ -727,10 +929,25 @@ class ImuCalibration:
                     still = (run >= cfg.still_frames) & self._still_ok
                 if cfg.zupt_min_samples > 0:
                     zero_v = (run >= cfg.zupt_frames) & self._still_ok
+            ref = None  # the stride pair's world reference (stride_weight): the fused neck
+            if cfg.stride_weight > 0 and joints_world is not None:
+                nk = sk.J["neck"]
+                J = np.asarray(joints_world, dtype=float)
+                if J.shape == (sk.K, 3) and (joints_valid is None or bool(joints_valid[nk])):
+                    ref = J[nk]
+            dt = None if self.fps is None else 1.0 / self.fps
             for i, c in enumerate(self.calibrators):
-                c.add_gravity(f_global[i], bool(still[i]), bool(zero_v[i]))
-        elif self._stillness is not None:
-            self._stillness.step(R_I, None)  # keeps the turn rate to the next frame
+                c.add_gravity(f_global[i], bool(still[i]), bool(zero_v[i]), ref, dt)
+            if self._cycles is not None:  # gait-cycle closures (cycle_match_deg)
+                idx = np.flatnonzero(self._still_ok)
+                sums, n = self._cycles.step(R_I[idx], f_global[idx])
+                for j in np.flatnonzero(n):
+                    self.calibrators[idx[j]].add_cycle(sums[j], int(n[j]))
+        else:
+            if self._stillness is not None:
+                self._stillness.step(R_I, None)  # keeps the turn rate to the next frame
+            if self._cycles is not None:  # no sums across a frame without acceleration
+                self._cycles.reset()
         hw = self.config.hinge_weight
         if root_rot is not None and hw > 0 and self._hinge.any():
             Rr = np.asarray(root_rot, dtype=float)
