@@ -1010,7 +1010,8 @@ def test_gait_cycle_closures_give_gravity_where_a_run_never_stands_still():
     with pytest.raises(InputError, match=r"ImuCalibConfig\.cycle_min_s"):
         ImuCalibConfig(cycle_min_s=3.0)
     for kw in ({"cycle_match_deg": -1.0}, {"cycle_min_samples": -1}, {"stride_weight": np.nan},
-               {"stride_min_m": True}):
+               {"stride_min_m": True}, {"cycle_bones": ("l_shin",)},
+               {"cycle_bones": "l_lower_leg"}):
         with pytest.raises(InputError, match=r"ImuCalibConfig\.(cycle|stride)") as e:
             ImuCalibConfig(**kw)
         assert "\n" not in str(e.value)

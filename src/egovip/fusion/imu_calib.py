@@ -175,6 +175,10 @@ class ImuCalibConfig:
     """Longest interval searched for a closure."""
     cycle_min_samples: int = 30
     """Samples the closures must hold before their sum is the gravity pair."""
+    cycle_bones: tuple[str, ...] = ("l_lower_leg", "r_lower_leg")
+    """Bones whose sensors get gait-cycle closures. Not the forearms: a forearm back at an
+    earlier orientation need not move as it did then (the upper arm and the body are free),
+    and with them the arm-gesture validation set was 3.99 -> 4.22 cm (docs/pipeline.md)."""
     cycle_acc_tol: float = 0.0
     """If > 0, a closure also needs the specific force in the sensor frame at both compared
     instants to match within this (m/s^2): the same swing, not a larger or smaller one."""
@@ -202,6 +206,12 @@ class ImuCalibConfig:
     def __post_init__(self) -> None:
         if self.k < 2:
             raise InputError("ImuCalibConfig", f"k must be at least 2, got {self.k}")
+        for name in ("still_bones", "hinge_bones", "cycle_bones"):
+            unknown = [b for b in getattr(self, name) if b not in sk.B]
+            if isinstance(getattr(self, name), str) or unknown:
+                raise InputError(f"ImuCalibConfig.{name}",
+                                 f"must be bone names ({', '.join(sk.BONES)}), got "
+                                 f"{getattr(self, name)!r}")
         if self.nn not in ("brute", "kdtree"):
             raise InputError("ImuCalibConfig", f"nn must be 'brute' or 'kdtree', got {self.nn!r}")
         if not 0.0 < self.decay <= 1.0:
@@ -812,6 +822,7 @@ class ImuCalibration:
         self.calibrators = [ImuOffsetCalibrator(self.config) for _ in self.sites]
         self._hinge = np.array([bn in self.config.hinge_bones for bn in self.bones])
         self._still_ok = np.array([bn in self.config.still_bones for bn in self.bones])
+        self._cycle_ok = np.array([bn in self.config.cycle_bones for bn in self.bones])
         # the sign of the rest bone's x axis along the root's (rest pose: limbs hang down)
         rest = sk.frame_from_direction(np.tile(-sk.UP, (len(b), 1)), sk.REST_TWIST_REF[b])
         self._hinge_sign = np.sign(rest[:, :, 0] @ sk.RIGHT)
@@ -823,7 +834,7 @@ class ImuCalibration:
                            and (cfg.still_weight > 0 or cfg.zupt_min_samples > 0) else None)
         self._cycles = (CycleClosure(fps, cfg.cycle_match_deg, cfg.cycle_lag_s,
                                      cfg.cycle_min_s, cfg.cycle_max_s, cfg.cycle_acc_tol)
-                        if fps is not None and self._still_ok.any() and cfg.cycle_match_deg > 0
+                        if fps is not None and self._cycle_ok.any() and cfg.cycle_match_deg > 0
                         and cfg.gravity_weight > 0 else None)
 
     def reset(self) -> None:
@@ -939,7 +950,7 @@ class ImuCalibration:
             for i, c in enumerate(self.calibrators):
                 c.add_gravity(f_global[i], bool(still[i]), bool(zero_v[i]), ref, dt)
             if self._cycles is not None:  # gait-cycle closures (cycle_match_deg)
-                idx = np.flatnonzero(self._still_ok)
+                idx = np.flatnonzero(self._cycle_ok)
                 sums, n = self._cycles.step(R_I[idx], f_global[idx])
                 for j in np.flatnonzero(n):
                     self.calibrators[idx[j]].add_cycle(sums[j], int(n[j]))
