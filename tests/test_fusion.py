@@ -1093,3 +1093,50 @@ def test_stillness_test_counts_frames_in_a_row_per_sensor():
     for bad in (0.0, float("nan"), "30"):
         with pytest.raises(InputError, match="fps"):
             StillnessTest(bad, 1.0, 1.0, 3)
+
+
+def test_acceleration_pairs_give_a_seen_wrist_its_heading():
+    """ImuCalibConfig.acc_pair_weight: a forearm sensor whose offset R^W is a 20-degree yaw
+    and a 10-degree tilt, its wrist (the forearm's tip) seen moving on a 20 cm horizontal
+    circle at 1 Hz while the elbow is never seen (so no direction pair). The wrist's
+    second difference over 2h frames is the world image of the triangularly weighted sum of
+    the specific force; the circle's centripetal acceleration turns in the horizontal plane,
+    so the pairs fix the heading that gravity leaves open: R^W within 1 degree after 3 s,
+    20 degrees off without. A frame without accelerations starts the history afresh."""
+    from egovip import skeleton as sk
+    from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
+    from egovip.rig.headset import default_rig
+
+    fps, T = 30.0, 90
+    rig = default_rig(imus=4)
+    wrist_s = [m.bone for m in rig.imus].index("l_forearm")
+    R_W = (geo.rotvec_to_matrix(np.array([0.0, 0.0, np.radians(20.0)]))
+           @ geo.rotvec_to_matrix(np.array([np.radians(10.0), 0.0, 0.0])))
+    t = np.arange(T) / fps
+    w = 2 * np.pi
+    p = np.stack([0.2 * np.cos(w * t), 0.3 + 0.2 * np.sin(w * t), np.full(T, 1.0)], 1)
+    a = -w * w * (p - [0.0, 0.3, 1.0])
+    R_ws = geo.rotvec_to_matrix(np.outer(0.5 * np.sin(w * t / 3), [0.0, 1.0, 0.0]))
+    f = np.einsum("tji,tj->ti", R_ws, a + [0.0, 0.0, 9.81])
+    R_I = np.tile(np.eye(3), (T, 4, 1, 1))
+    acc = np.tile([0.0, 0.0, 9.81], (T, 4, 1))
+    R_I[:, wrist_s] = np.einsum("ji,tjk->tik", R_W, R_ws)
+    acc[:, wrist_s] = f
+    J = np.full((T, 13, 3), np.nan)
+    J[:, sk.JOINTS.index("l_wrist")] = p
+    valid = np.zeros(13, bool)
+    valid[sk.JOINTS.index("l_wrist")] = True
+
+    def final_error(**kw):
+        calib = ImuCalibration(rig.imus, ImuCalibConfig(**kw), fps=fps)
+        for k in range(T):
+            res = calib.step(R_I[k], J[k], valid, acc=None if k == 40 else acc[k])
+        assert res.n_samples[wrist_s] == 0  # no direction pair: the elbow is never seen
+        return float(np.degrees(geo.relative_angle(res.R_W[wrist_s], R_W)))
+
+    assert final_error() < 1.0
+    assert final_error(acc_pair_weight=0.0) > 15.0
+    with pytest.raises(InputError, match=r"ImuCalibConfig\.acc_pair_frames"):
+        ImuCalibConfig(acc_pair_frames=0)
+    with pytest.raises(InputError, match=r"ImuCalibConfig\.acc_pair_bones"):
+        ImuCalibConfig(acc_pair_bones=("l_hand",))

@@ -179,6 +179,19 @@ class ImuCalibConfig:
     """Bones whose sensors get gait-cycle closures. Not the forearms: a forearm back at an
     earlier orientation need not move as it did then (the upper arm and the body are free),
     and with them the arm-gesture validation set was 3.99 -> 4.22 cm (docs/pipeline.md)."""
+    acc_pair_weight: float = 3.0
+    """egovip addition (0: off): acceleration pairs for the sensors of ``acc_pair_bones``,
+    whose bone tip the cameras see. Where the tip joint is seen at ``t - 2h``, ``t - h`` and
+    ``t`` (``h = acc_pair_frames``), its second difference plus gravity's share,
+    ``p(t) - 2 p(t - h) + p(t - 2h) + g_up dt^2 h^2``, is the world image of the sensor's
+    specific force summed with the triangular weights ``w_k = h - abs(k - (t - h))``,
+    ``dt^2 sum_k w_k R^I f_k``: one vector pair of eq. 10 (both in metres) of this weight. Its
+    horizontal part carries the heading that direction pairs of a forearm held in a few
+    directions leave loose."""
+    acc_pair_frames: int = 8
+    """``h`` of the acceleration pair's second difference (frames)."""
+    acc_pair_bones: tuple[str, ...] = ("l_forearm", "r_forearm")
+    """Bones whose sensors get acceleration pairs (their tip joints must be seen)."""
     cycle_acc_tol: float = 0.0
     """If > 0, a closure also needs the specific force in the sensor frame at both compared
     instants to match within this (m/s^2): the same swing, not a larger or smaller one."""
@@ -206,7 +219,7 @@ class ImuCalibConfig:
     def __post_init__(self) -> None:
         if self.k < 2:
             raise InputError("ImuCalibConfig", f"k must be at least 2, got {self.k}")
-        for name in ("still_bones", "hinge_bones", "cycle_bones"):
+        for name in ("still_bones", "hinge_bones", "cycle_bones", "acc_pair_bones"):
             unknown = [b for b in getattr(self, name) if b not in sk.B]
             if isinstance(getattr(self, name), str) or unknown:
                 raise InputError(f"ImuCalibConfig.{name}",
@@ -231,12 +244,12 @@ class ImuCalibConfig:
                              f"got {self.cycle_min_s}")
         for name in ("stride_weight", "stride_min_m", "stride_max_s", "stride_max_angle_deg",
                      "cycle_match_deg", "cycle_lag_s", "cycle_min_s", "cycle_max_s",
-                     "cycle_acc_tol"):
+                     "cycle_acc_tol", "acc_pair_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
                                            and v >= 0):
                 raise InputError(f"ImuCalibConfig.{name}", f"must be a number >= 0, got {v!r}")
-        for name in ("still_frames", "still_fade_samples", "zupt_frames"):
+        for name in ("still_frames", "still_fade_samples", "zupt_frames", "acc_pair_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"ImuCalibConfig.{name}", f"must be an integer >= 1, got {v!r}")
@@ -304,7 +317,7 @@ class ImuOffsetCalibrator:
         self._z_open1 = np.zeros(3)  # sum of i f_i over the open interval (stride_weight)
         self._z_ref0: np.ndarray | None = None  # the world reference at its first instant
         self.n_strides = 0  # stride pairs used
-        self._B_hinge = np.zeros((3, 3))
+        self._B_hinge = np.zeros((3, 3))  # the weak pairs: hinge axes, strides, accelerations
         self._hinge_w = 0.0
         self._dirty = False
         self._H_stale = False  # _H is the clusters' Wahba matrix (none yet: zero)
@@ -522,6 +535,13 @@ class ImuOffsetCalibrator:
                 self._z_ref0 = _finite_or_none(ref_world)
         if self._gravity_count() >= self.config.gravity_min_samples:
             self._dirty = True
+
+    def add_vector_pair(self, x_I: np.ndarray, x_W: np.ndarray, weight: float) -> None:
+        """Add a weighted pair of vectors (sensor global frame, world; not unit) to eq. 10
+        (``acc_pair_weight``)."""
+        self._B_hinge += weight * np.outer(x_W, x_I)
+        self._hinge_w += weight * float(np.linalg.norm(x_I) * np.linalg.norm(x_W))
+        self._dirty = True
 
     def add_cycle(self, f_sum: np.ndarray, n: int) -> None:
         """Add a gait-cycle closure (``cycle_match_deg``): the sum of ``R^I acc`` over an
@@ -823,6 +843,8 @@ class ImuCalibration:
         self._hinge = np.array([bn in self.config.hinge_bones for bn in self.bones])
         self._still_ok = np.array([bn in self.config.still_bones for bn in self.bones])
         self._cycle_ok = np.array([bn in self.config.cycle_bones for bn in self.bones])
+        self._acc_ok = np.array([bn in self.config.acc_pair_bones for bn in self.bones])
+        self._acc_hist: list = []  # (tip positions (S, 3), tip seen (S,), R^I f (S, 3))
         # the sign of the rest bone's x axis along the root's (rest pose: limbs hang down)
         rest = sk.frame_from_direction(np.tile(-sk.UP, (len(b), 1)), sk.REST_TWIST_REF[b])
         self._hinge_sign = np.sign(rest[:, :, 0] @ sk.RIGHT)
@@ -844,6 +866,38 @@ class ImuCalibration:
             self._stillness.reset()
         if self._cycles is not None:
             self._cycles.reset()
+        self._acc_hist = []
+
+    def _acc_pairs(self, joints_world, joints_valid, f_global) -> None:
+        """``acc_pair_weight``: this frame's acceleration pairs."""
+        cfg = self.config
+        h = cfg.acc_pair_frames
+        S = len(self.sites)
+        if joints_world is None or f_global is None or self.fps is None:
+            self._acc_hist = []
+            return
+        J = np.asarray(joints_world, dtype=float)
+        p = J[self._tip]
+        seen = np.isfinite(p).all(-1) & self._acc_ok
+        if joints_valid is not None:
+            seen &= np.asarray(joints_valid, bool)[self._tip]
+        self._acc_hist.append((p, seen, f_global))
+        if len(self._acc_hist) > 2 * h + 1:
+            del self._acc_hist[0]
+        if len(self._acc_hist) < 2 * h + 1:
+            return
+        H = self._acc_hist
+        ok = H[-1][1] & H[-1 - h][1] & H[0][1]
+        if not ok.any():
+            return
+        dt = 1.0 / self.fps
+        w = (h - np.abs(np.arange(1, 2 * h + 1) - h)).astype(float)  # samples t-2h+1 .. t
+        F = np.stack([x[2] for x in H[1:]])  # (2h, S, 3)
+        x_I = dt * dt * np.einsum("k,ksi->si", w, F)
+        x_W = H[-1][0] - 2.0 * H[-1 - h][0] + H[0][0]
+        x_W = x_W + np.array([0.0, 0.0, _G]) * dt * dt * w.sum()
+        for i in np.flatnonzero(ok):
+            self.calibrators[i].add_vector_pair(x_I[i], x_W[i], cfg.acc_pair_weight)
 
     def save(self, path: str | Path) -> Path:
         """Write what every sensor's calibration has learnt (``egovip reconstruct
@@ -949,6 +1003,8 @@ class ImuCalibration:
             dt = None if self.fps is None else 1.0 / self.fps
             for i, c in enumerate(self.calibrators):
                 c.add_gravity(f_global[i], bool(still[i]), bool(zero_v[i]), ref, dt)
+            if cfg.acc_pair_weight > 0 and self._acc_ok.any():
+                self._acc_pairs(joints_world, joints_valid, f_global)
             if self._cycles is not None:  # gait-cycle closures (cycle_match_deg)
                 idx = np.flatnonzero(self._cycle_ok)
                 sums, n = self._cycles.step(R_I[idx], f_global[idx])
@@ -959,6 +1015,7 @@ class ImuCalibration:
                 self._stillness.step(R_I, None)  # keeps the turn rate to the next frame
             if self._cycles is not None:  # no sums across a frame without acceleration
                 self._cycles.reset()
+            self._acc_hist = []  # nor second differences (acc_pair_weight)
         hw = self.config.hinge_weight
         if root_rot is not None and hw > 0 and self._hinge.any():
             Rr = np.asarray(root_rot, dtype=float)
