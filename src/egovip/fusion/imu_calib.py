@@ -872,11 +872,12 @@ class ImuCalibration:
         """``acc_pair_weight``: this frame's acceleration pairs."""
         cfg = self.config
         h = cfg.acc_pair_frames
-        S = len(self.sites)
         if joints_world is None or f_global is None or self.fps is None:
             self._acc_hist = []
             return
         J = np.asarray(joints_world, dtype=float)
+        if J.shape != (sk.K, 3):
+            raise InputError("joints_world", f"must be (13, 3), got {J.shape}")
         p = J[self._tip]
         seen = np.isfinite(p).all(-1) & self._acc_ok
         if joints_valid is not None:
