@@ -36,6 +36,11 @@ Additions (documented, each can be switched off for the paper's exact algorithm)
   detection) and the detector's confidence is high enough.
 * ``decay``: every update multiplies the cluster counts by it, so old samples fade (a
   sensor that slips on its strap is re-learnt); 1 is algorithm 1.
+* pairs that are not visual directions, each in ``ImuCalibConfig`` with its reasons and each
+  0 to switch off: gravity (the mean specific force, with a still start, zero-velocity
+  intervals and gait-cycle closures for the lower legs), the hinge axis and the stride
+  direction for the leg sensors' heading, and the seen wrist's acceleration for the wrists
+  (docs/pipeline.md measures each).
 
 The lower-bone orientation of eq. 8 is available every frame whether or not the bone is
 seen, and the heading reset ``R^H`` (the rotation about the world up axis contained in R^W,
@@ -158,7 +163,7 @@ class ImuCalibConfig:
     """Bones that get the hinge pair."""
     cycle_match_deg: float = 10.0
     """egovip addition (0: off): gait-cycle closures for the gravity pair of the
-    ``still_bones`` sensors, which a run never holds still (no zero-velocity instant). A
+    ``cycle_bones`` sensors, which a run never holds still (no zero-velocity instant). A
     shin that is back at the orientation it had one cycle earlier, and was so
     ``cycle_lag_s`` before as well (the same phase of the swing, not its way back), moves as
     it did then: periodic gait repeats the sensor's velocity with its orientation. Between
@@ -179,6 +184,9 @@ class ImuCalibConfig:
     """Bones whose sensors get gait-cycle closures. Not the forearms: a forearm back at an
     earlier orientation need not move as it did then (the upper arm and the body are free),
     and with them the arm-gesture validation set was 3.99 -> 4.22 cm (docs/pipeline.md)."""
+    cycle_acc_tol: float = 0.0
+    """If > 0, a closure also needs the specific force in the sensor frame at both compared
+    instants to match within this (m/s^2): the same swing, not a larger or smaller one."""
     acc_pair_weight: float = 3.0
     """egovip addition (0: off): acceleration pairs for the sensors of ``acc_pair_bones``,
     whose bone tip the cameras see. Where the tip joint is seen at ``t - 2h``, ``t - h`` and
@@ -192,14 +200,11 @@ class ImuCalibConfig:
     """``h`` of the acceleration pair's second difference (frames)."""
     acc_pair_bones: tuple[str, ...] = ("l_forearm", "r_forearm")
     """Bones whose sensors get acceleration pairs (their tip joints must be seen)."""
-    cycle_acc_tol: float = 0.0
-    """If > 0, a closure also needs the specific force in the sensor frame at both compared
-    instants to match within this (m/s^2): the same swing, not a larger or smaller one."""
     stride_weight: float = 3.0
     """egovip addition (0: off): the heading pair of a stride. Between two zero-velocity
     instants of a ``still_bones`` sensor (``zupt_frames``) its velocity is zero at both
     ends, so its displacement is the double integral of ``R^I acc`` minus the interval's own
-    mean (the sensor's global-frame gravity, eq. of ``zupt_min_samples``), whatever the
+    mean (the sensor's global-frame gravity, as for ``zupt_min_samples``), whatever the
     tilt of ``R^W``: ``d^I = dt^2 (m N (N + 1) / 2 - sum_i i f_i)`` over the N samples
     ``f_i``, ``m`` their mean. A planted foot's sensor moves one stride between two stances;
     the body moves the same way, and the fused neck (always seen) is where the world frame
