@@ -747,18 +747,21 @@ def _tilted_still_leg(T: int, tilt_deg: float, acc_world=(0.0, 0.0, 0.0)):
 
 def test_a_still_lower_leg_has_its_tilt_from_the_first_frames():
     """ImuCalibConfig.still_weight: a lower-leg sensor standing still with a 20-degree tilt
-    offset; its R^W tilt is right (the gravity pair active) from the second frame with the
-    stillness weight, and only after ``gravity_min_samples`` without; the wrists never get
-    the weight; without a frame rate no sample is still."""
+    offset; its R^W tilt is right (the gravity pair active) from the third frame with the
+    stillness weight (two still samples count 32, over ``still_gravity_min_samples``), and
+    only after ``still_gravity_min_samples`` without; a wrist with the same signals gets
+    neither the weight nor the longer wait (``gravity_min_samples``); without a frame rate
+    no sample is still."""
     from egovip.fusion.imu_calib import ImuCalibConfig, ImuCalibration
     from egovip.rig.headset import default_rig
 
+    T = 40
     rig = default_rig(imus=4)
     leg = [m.bone for m in rig.imus].index("l_lower_leg")
     wrist = [m.bone for m in rig.imus].index("l_forearm")
-    R_I1, acc1, R_W = _tilted_still_leg(20, 20.0)
-    R_I = np.tile(np.eye(3), (20, 4, 1, 1))
-    acc = np.tile([0.0, 0.0, 9.81], (20, 4, 1))
+    R_I1, acc1, R_W = _tilted_still_leg(T, 20.0)
+    R_I = np.tile(np.eye(3), (T, 4, 1, 1))
+    acc = np.tile([0.0, 0.0, 9.81], (T, 4, 1))
     R_I[:, leg], acc[:, leg] = R_I1, acc1
     R_I[:, wrist], acc[:, wrist] = R_I1, acc1  # the same still, tilted sensor on a wrist
 
@@ -768,24 +771,30 @@ def test_a_still_lower_leg_has_its_tilt_from_the_first_frames():
     def run(cfg, fps):
         calib = ImuCalibration(rig.imus, cfg, fps=fps)
         return np.array([[tilt_err(R) for R in calib.step(R_I[t], acc=acc[t]).R_W[[leg, wrist]]]
-                         for t in range(20)])
+                         for t in range(T)])
 
     on = run(ImuCalibConfig(), 30.0)
-    off = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=0), 30.0)
+    # the plain mean alone (a still shin also closes cycles, which would give gravity sooner)
+    off = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=0, cycle_match_deg=0.0), 30.0)
     no_fps = run(ImuCalibConfig(), None)
-    n = ImuCalibConfig().gravity_min_samples
-    assert on[0, 0] > 15 and np.all(on[1:, 0] < 1.0)  # frame 0 has no turn rate yet
-    assert np.all(off[: n - 1, 0] > 15) and np.all(off[n - 1:, 0] < 1.0)  # the prior: 0.5
+    n_leg = ImuCalibConfig().still_gravity_min_samples
+    n_wrist = ImuCalibConfig().gravity_min_samples
+    assert n_leg > n_wrist
+    assert np.all(on[:2, 0] > 15) and np.all(on[2:, 0] < 1.0)  # frame 0 has no turn rate yet
+    assert np.all(off[: n_leg - 1, 0] > 15) and np.all(off[n_leg - 1:, 0] < 1.0)  # prior: 0.5
+    assert np.all(off[: n_wrist - 1, 1] > 15) and np.all(off[n_wrist - 1:, 1] < 1.0)
     np.testing.assert_allclose(on[:, 1], off[:, 1])  # a wrist: as without the weight
-    np.testing.assert_allclose(no_fps, off)
+    np.testing.assert_allclose(no_fps[:, 1], off[:, 1])
+    np.testing.assert_allclose(no_fps[:, 0], off[:, 0], atol=1e-6)  # no still weight
     # the same leg turning about the vertical at 2 rad/s (|f| = g throughout): not still
-    Rz = geo.rotvec_to_matrix(np.outer(np.arange(20) * 2.0 / 30.0, [0.0, 0.0, 1.0]))
+    Rz = geo.rotvec_to_matrix(np.outer(np.arange(T) * 2.0 / 30.0, [0.0, 0.0, 1.0]))
     R_I[:, leg] = np.einsum("ji,tjk->tik", R_W, Rz)
     acc[:, leg] = np.einsum("tji,j->ti", Rz, [0.0, 0.0, 9.81])
-    turning = run(ImuCalibConfig(), 30.0)
-    turning_off = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=0), 30.0)
+    turning = run(ImuCalibConfig(cycle_match_deg=0.0), 30.0)
+    turning_off = run(ImuCalibConfig(still_weight=0.0, zupt_min_samples=0, cycle_match_deg=0.0),
+                      30.0)
     np.testing.assert_allclose(turning, turning_off)
-    assert np.all(turning[: n - 1, 0] > 15)
+    assert np.all(turning[: n_leg - 1, 0] > 15)
 
 
 def test_still_samples_fade_out_for_the_plain_mean():

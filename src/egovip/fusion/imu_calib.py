@@ -110,6 +110,10 @@ class ImuCalibConfig:
     which a hanging limb's direction does not feel."""
     gravity_min_samples: int = 15
     """Accelerometer samples averaged before the gravity pair is used."""
+    still_gravity_min_samples: int = 30
+    """The same for the ``still_bones`` sensors (the lower legs): a walking shin's running
+    mean is as far off in its first second as the prior is (its velocity change over the
+    time), so it waits longer; a still start's weighted samples count toward it."""
     still_weight: float = 15.0
     """egovip addition (0: off): extra count of a sample taken while the sensor is still
     (``still_frames`` frames in a row turning slower than ``still_rate_rad_s`` with a specific
@@ -254,7 +258,8 @@ class ImuCalibConfig:
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)
                                            and v >= 0):
                 raise InputError(f"ImuCalibConfig.{name}", f"must be a number >= 0, got {v!r}")
-        for name in ("still_frames", "still_fade_samples", "zupt_frames", "acc_pair_frames"):
+        for name in ("still_frames", "still_fade_samples", "zupt_frames", "acc_pair_frames",
+                     "gravity_min_samples", "still_gravity_min_samples"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"ImuCalibConfig.{name}", f"must be an integer >= 1, got {v!r}")
@@ -844,7 +849,10 @@ class ImuCalibration:
         self._bone_idx = b
         self._base = sk.BONE_BASE[b]
         self._tip = sk.BONE_TIP[b]
-        self.calibrators = [ImuOffsetCalibrator(self.config) for _ in self.sites]
+        leg_cfg = dataclasses.replace(self.config,
+                                      gravity_min_samples=self.config.still_gravity_min_samples)
+        self.calibrators = [ImuOffsetCalibrator(leg_cfg if bn in self.config.still_bones
+                                                else self.config) for bn in self.bones]
         self._hinge = np.array([bn in self.config.hinge_bones for bn in self.bones])
         self._still_ok = np.array([bn in self.config.still_bones for bn in self.bones])
         self._cycle_ok = np.array([bn in self.config.cycle_bones for bn in self.bones])
