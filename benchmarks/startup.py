@@ -43,7 +43,7 @@ def load_errors(folder: Path, method: str) -> dict[str, FrameErrors]:
         if not path.is_file():
             raise InputError(path, f"missing: no {method} result for capture {clip.name}")
         cap = capture_io.load(clip)
-        out[clip.name] = frame_errors(cap.groundtruth, load_result(path))
+        out[clip.name] = frame_errors(cap.groundtruth, load_result(path), imu_sites=cap.imu.sites)
     if not out:
         raise InputError(caps, "holds no capture")
     return out

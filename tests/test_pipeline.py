@@ -10,8 +10,16 @@ import pytest
 
 from egovip import skeleton as sk
 from egovip.errors import InputError
-from egovip.evaluate import evaluate, frame_errors, joint_classes, rotation_angle_deg, summarize
+from egovip.evaluate import (
+    evaluate,
+    format_report,
+    frame_errors,
+    joint_classes,
+    rotation_angle_deg,
+    summarize,
+)
 from egovip.fusion import JointWeights, MultiViewConfig
+from egovip.geometry import rotvec_to_matrix
 from egovip.pipeline import (
     Reconstructor,
     ReconstructorConfig,
@@ -900,3 +908,43 @@ def test_orientation_window_load_refuses_bad_windows():
     a = net.predict(np.eye(3))
     net.load_window(x)
     np.testing.assert_allclose(net.predict(np.eye(3)), a, atol=1e-6)
+
+
+def test_result_keeps_the_calibration_and_eval_scores_it(tmp_path, cap8, gt_det):
+    """The result file keeps the IMU calibration's R^W per frame (``imu_R_W``,
+    ``imu_sites``), and ``egovip eval`` scores it against the capture's true offsets:
+    an oracle with the true offsets turned by 5 degrees about the world x axis is 5 degrees
+    off in total and in tilt, one turned about the vertical 5 in total and 0 in tilt; a
+    method without IMUs has none; a bad shape or a site the capture lacks is a one-line
+    error."""
+    res = Reconstructor(cap8.rig, _config("ours"), fps=cap8.fps).run(
+        cap8, detections=gt_det, progress=False)
+    back = load_result(save_result(res, tmp_path / "ours.npz"))
+    T = res.n_frames
+    assert back.imu_sites == res.imu_sites and len(back.imu_sites) == 4
+    np.testing.assert_array_equal(back.imu_R_W, res.imu_R_W)
+    gt = cap8.groundtruth
+    sites = list(cap8.imu.sites)
+    rep = evaluate(gt, back, imu_sites=sites)["imu_offset_deg"]
+    assert set(rep) == set(back.imu_sites)
+    truth = np.asarray(gt["imu_offsets"])[[sites.index(s) for s in back.imu_sites]]
+    for axis, want_tilt in (([1.0, 0, 0], 5.0), ([0, 0, 1.0], 0.0)):
+        turn = rotvec_to_matrix(np.radians(5.0) * np.array(axis))
+        back.imu_R_W = np.tile(turn @ truth, (T, 1, 1, 1))
+        rep = evaluate(gt, back, imu_sites=sites)["imu_offset_deg"]
+        for s in back.imu_sites:
+            assert rep[s]["total"]["mean"] == pytest.approx(5.0, abs=1e-6)
+            assert rep[s]["tilt"]["mean"] == pytest.approx(want_tilt, abs=1e-4)
+            assert rep[s]["last_frame_mean"] == pytest.approx(5.0, abs=1e-6)
+    assert "IMU offsets against the truth" in format_report(evaluate(gt, back, imu_sites=sites))
+    assert "imu_offset_deg" not in evaluate(gt, back)  # without the capture's site order
+    hg = Reconstructor(cap8.rig, _config("hg3d"), fps=cap8.fps).run(
+        cap8, detections=gt_det, progress=False)
+    assert hg.imu_R_W is None and "imu_offset_deg" not in evaluate(gt, hg, imu_sites=sites)
+    back.imu_sites = ("l_wrist", "r_wrist", "l_ankle", "l_hand")
+    with pytest.raises(InputError, match="not in the capture"):
+        evaluate(gt, back, imu_sites=sites)
+    res.imu_R_W = res.imu_R_W[:, :3]
+    with pytest.raises(InputError, match="'imu_R_W' has shape") as e:
+        load_result(save_result(res, tmp_path / "bad_imu.npz"))
+    assert "\n" not in str(e.value)

@@ -231,7 +231,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if not is_result_file(args.result):
         raise InputError(args.result, "neither a reconstruction result (egovip reconstruct) nor a "
                          "detections file (egovip detect)")
-    report = evaluate(cap.groundtruth, load_result(args.result))
+    report = evaluate(cap.groundtruth, load_result(args.result), imu_sites=cap.imu.sites)
     sys.stdout.write((json.dumps(report) if args.json else format_report(report)) + "\n")
     return 0
 

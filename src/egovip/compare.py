@@ -254,7 +254,7 @@ def run_compare(cfg: CompareConfig) -> dict:
             result = _stamp_weights(run_method(cap, method, res_dir, cfg.threads), method)
             save_result(result, path)
         clip.results[method] = path
-        fe = frame_errors(cap.groundtruth, result)
+        fe = frame_errors(cap.groundtruth, result, imu_sites=cap.imu.sites)
         errors[method].append(fe)
         per_clip.setdefault(clip.name, {})[method] = summarize(fe, method)["position_cm"]["total"]
         if clip.name == plot_clip:

@@ -20,6 +20,7 @@ pools any number of them (several captures); :func:`evaluate` is both for one ca
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,6 +91,11 @@ class FrameErrors:
     stage_ms: dict[str, np.ndarray]
     arm_imu_weight: np.ndarray | None = None
     arm_raise_deg: np.ndarray | None = None
+    imu_offset_deg: np.ndarray | None = None
+    """(T, S) the calibration's ``R^W`` against the true offset per sensor (degrees)."""
+    imu_tilt_deg: np.ndarray | None = None
+    """(T, S) the same for the up axis alone (the tilt part)."""
+    imu_sites: tuple[str, ...] | None = None
 
     @property
     def n_frames(self) -> int:
@@ -104,10 +110,14 @@ def _jerk(joints: np.ndarray, fps: float) -> np.ndarray:
     return np.where(n > 0, np.nansum(d3, axis=-1) / np.maximum(n, 1), np.nan)
 
 
-def frame_errors(groundtruth: dict, result, fps: float | None = None) -> FrameErrors:
+def frame_errors(groundtruth: dict, result, fps: float | None = None,
+                 imu_sites: Sequence[str] | None = None) -> FrameErrors:
     """Errors of a result (``egovip.pipeline.Result`` or anything with ``joints``,
     ``bone_rot``, ``fps``, ``latency_ms``) against a capture's ground truth (the
-    ``groundtruth.npz`` dict: ``joints``, ``bone_rot``, ``visibility``)."""
+    ``groundtruth.npz`` dict: ``joints``, ``bone_rot``, ``visibility``). With the capture's
+    IMU site order ``imu_sites`` (``capture.imu.sites``), a result that has the
+    calibration's ``imu_R_W`` and a ground truth that has ``imu_offsets`` also get the
+    offsets' errors per sensor."""
     if groundtruth is None:
         raise InputError("capture", "has no groundtruth.npz: nothing to evaluate against")
     gj = np.asarray(groundtruth["joints"], float)
@@ -134,7 +144,32 @@ def frame_errors(groundtruth: dict, result, fps: float | None = None) -> FrameEr
                        stage_ms={k: np.asarray(v, float)
                                  for k, v in (getattr(result, "stage_ms", None) or {}).items()},
                        arm_imu_weight=_arm_weight(result, T),
-                       arm_raise_deg=_arm_weight(result, T, "arm_raise_deg"))
+                       arm_raise_deg=_arm_weight(result, T, "arm_raise_deg"),
+                       **_imu_offset_errors(groundtruth, result, T, imu_sites))
+
+
+def _imu_offset_errors(groundtruth: dict, result, T: int, imu_sites) -> dict:
+    """``imu_offset_deg``, ``imu_tilt_deg`` and ``imu_sites`` of :class:`FrameErrors` (empty
+    when the result, the ground truth or the site order lacks what they need)."""
+    R = getattr(result, "imu_R_W", None)
+    sites = getattr(result, "imu_sites", None)
+    if R is None or sites is None or imu_sites is None or "imu_offsets" not in groundtruth:
+        return {}
+    R = np.asarray(R, float)
+    if R.shape != (T, len(sites), 3, 3):
+        raise InputError("result", f"imu_R_W {R.shape} does not match {T} frames and "
+                         f"sensors {list(sites)}")
+    order = list(imu_sites)
+    unknown = [s for s in sites if s not in order]
+    if unknown:
+        raise InputError("result", f"IMU sites {unknown} are not in the capture "
+                         f"({order}): a result of another capture?")
+    true = np.asarray(groundtruth["imu_offsets"], float)[[order.index(s) for s in sites]]
+    total = rotation_angle_deg(R, true[None])
+    # the up axis in each sensor's global frame: (R^W)^T e_z, estimated against true
+    up_est, up_true = R[..., 2, :], true[None, :, 2, :]
+    tilt = np.degrees(np.arccos(np.clip(np.sum(up_est * up_true, -1), -1.0, 1.0)))
+    return {"imu_offset_deg": total, "imu_tilt_deg": tilt, "imu_sites": tuple(sites)}
 
 
 def _arm_weight(result, T: int, name: str = "arm_imu_weight") -> np.ndarray | None:
@@ -262,14 +297,31 @@ def summarize(errors: list[FrameErrors] | FrameErrors, method: str = "",
     arm_raise = _arm_raise_report(errors)
     if arm_raise is not None:
         report["arm_out_of_view"] = arm_raise
+    imu = _imu_offset_report(errors)
+    if imu is not None:
+        report["imu_offset_deg"] = imu
     if clips is not None:
         report["clips"] = list(clips)
     return report
 
 
-def evaluate(groundtruth: dict, result, method: str | None = None) -> dict:
+def _imu_offset_report(errors: list[FrameErrors]) -> dict | None:
+    """Per sensor: the calibration's ``R^W`` error against the truth over all frames (total
+    and tilt) and at each capture's last frame (the mean over captures)."""
+    if any(e.imu_offset_deg is None for e in errors) or len({e.imu_sites for e in errors}) != 1:
+        return None
+    sites = errors[0].imu_sites
+    tot = np.concatenate([e.imu_offset_deg for e in errors])
+    tilt = np.concatenate([e.imu_tilt_deg for e in errors])
+    last = np.stack([e.imu_offset_deg[-1] for e in errors if e.n_frames])
+    return {s: {"total": _stats(tot[:, i]), "tilt": _stats(tilt[:, i]),
+                "last_frame_mean": float(last[:, i].mean())} for i, s in enumerate(sites)}
+
+
+def evaluate(groundtruth: dict, result, method: str | None = None,
+             imu_sites: Sequence[str] | None = None) -> dict:
     """:func:`frame_errors` then :func:`summarize` for one capture."""
-    return summarize(frame_errors(groundtruth, result),
+    return summarize(frame_errors(groundtruth, result, imu_sites=imu_sites),
                      method=method or str(getattr(result, "method", "")))
 
 
@@ -358,6 +410,12 @@ def format_report(report: dict, per_joint: bool = True) -> str:
                             f"mean turn {up['mean_turn_deg']:.1f} deg",
                             f"; {100 * up['raised_joints_outside_fraction']:.0f} % of them "
                             "outside the view in truth"))
+    imu = report.get("imu_offset_deg")
+    if imu:
+        out.append("IMU offsets against the truth, deg (mean over frames, tilt, at the end): " +
+                   "; ".join(f"{s} {v['total']['mean']:.1f} / {v['tilt']['mean']:.1f} / "
+                             f"{v['last_frame_mean']:.1f}" for s, v in imu.items()
+                             if v["total"]["mean"] is not None))
     return "\n".join(out) + "\n"
 
 

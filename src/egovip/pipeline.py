@@ -387,6 +387,10 @@ class Result:
     det_conf: np.ndarray | None = None
     arm_imu_weight: np.ndarray | None = None
     arm_raise_deg: np.ndarray | None = None
+    imu_R_W: np.ndarray | None = None
+    """(T, S, 3, 3) the IMU calibration's offsets ``R^W`` after each frame (``ours``,
+    ``ours8``), for the sensors ``imu_sites`` the method uses."""
+    imu_sites: tuple[str, ...] | None = None
     stage_ms: dict[str, np.ndarray] = field(default_factory=dict)
     config: dict = field(default_factory=dict)
 
@@ -422,6 +426,9 @@ def save_result(result: Result, path: str | Path) -> Path:
         a = getattr(result, name)
         if a is not None:
             arrays[name] = np.asarray(a)
+    if result.imu_R_W is not None:
+        arrays["imu_R_W"] = np.asarray(result.imu_R_W, dtype=float)
+        arrays["imu_sites"] = np.array([str(x) for x in result.imu_sites or ()])
     for stage, ms in result.stage_ms.items():
         arrays[f"stage_ms_{stage}"] = np.asarray(ms, dtype=float)
     tmp = path.with_name(path.stem + ".tmp.npz")
@@ -462,6 +469,14 @@ def load_result(path: str | Path) -> Result:
     except json.JSONDecodeError:
         raise InputError(path, "'config' is not valid JSON") from None
     stage_ms = {k[len("stage_ms_"):]: v for k, v in d.items() if k.startswith("stage_ms_")}
+    kw["imu_R_W"] = kw["imu_sites"] = None
+    if "imu_R_W" in d:  # optional (since session 23): the calibration's R^W per frame
+        sites = tuple(str(x) for x in np.atleast_1d(d.get("imu_sites", np.array([]))))
+        want = (T, len(sites), 3, 3)
+        if "imu_sites" not in d or d["imu_R_W"].shape != want:
+            raise InputError(path, f"'imu_R_W' has shape {d['imu_R_W'].shape}, expected {want} "
+                             f"for 'imu_sites' {list(sites)}")
+        kw["imu_R_W"], kw["imu_sites"] = d["imu_R_W"], sites
     return Result(method=str(d["method"]), fps=float(d["fps"]), stage_ms=stage_ms,
                   config=config, **kw)
 
@@ -1173,6 +1188,10 @@ class Reconstructor:
             det_conf=np.stack([d.conf for d in dets]), stage_ms=stage_ms,
             arm_imu_weight=np.array([r.arm_imu_weight for r in reports], dtype=float),
             arm_raise_deg=np.array([r.arm_raise_deg for r in reports], dtype=float),
+            imu_R_W=(np.stack([r.imu.R_W for r in reports])
+                     if reports and all(r.imu is not None for r in reports) else None),
+            imu_sites=(tuple(reports[0].imu.sites)
+                       if reports and all(r.imu is not None for r in reports) else None),
             config={"reconstructor": cfg.to_dict(), "capture": str(capture.path),
                     "detector": getattr(self._detector, "name", None)})
 
