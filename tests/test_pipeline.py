@@ -251,12 +251,16 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert load_result(off).config["reconstructor"]["balance"]["weight"] == 0.0
     capsys.readouterr()
     bad = tmp_path / "bad.npz"
-    for method, value in (("ours", "1.5"), ("ours", "nan"), ("ours8", "0.5")):
-        assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
-                     "--method", method, "--balance-weight", value]) == 2
-        err = capsys.readouterr().err
-        assert "--balance-weight" in err and len(err.strip().splitlines()) == 1, (method, value)
-        assert not bad.exists()
+
+    def rejected(flag: str, cases) -> None:  # each a one-line error naming the flag, no file
+        for method, value in cases:
+            assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections",
+                         str(det), "--method", method, flag, value]) == 2
+            err = capsys.readouterr().err
+            assert flag in err and len(err.strip().splitlines()) == 1, (flag, method, value)
+            assert not bad.exists()
+
+    rejected("--balance-weight", (("ours", "1.5"), ("ours", "nan"), ("ours8", "0.5")))
     # --out-of-view-band: saved with the result; for ours only, >= 0
     from egovip.fusion.out_of_view import OutOfViewConfig
 
@@ -269,12 +273,7 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert raised.shape == (load_result(out).n_frames, 2)
     assert ((raised >= 0) & (raised <= 60)).all() and not load_result(off).arm_raise_deg.any()
     capsys.readouterr()
-    for method, value in (("ours", "-1"), ("ours", "inf"), ("ours8", "20")):
-        assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections", str(det),
-                     "--method", method, "--out-of-view-band", value]) == 2
-        err = capsys.readouterr().err
-        assert "--out-of-view-band" in err and len(err.strip().splitlines()) == 1, (method, value)
-        assert not bad.exists()
+    rejected("--out-of-view-band", (("ours", "-1"), ("ours", "inf"), ("ours8", "20")))
     # --no-wrist-track: saved with the result; for ours only
     assert load_result(out).config["reconstructor"]["wrist_track"]["enabled"] is True
     assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
