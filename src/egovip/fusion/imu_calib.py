@@ -628,7 +628,8 @@ class ImuOffsetCalibrator:
         ``gravity_min_samples``). The still samples (``still_weight``) count ``1 +
         still_weight`` times at first; their extra weight fades out as the plain mean, which
         converges to gravity over any bounded motion, gathers ``still_fade_samples``. Once a
-        zero-velocity interval of ``zupt_min_samples`` is closed, its direction instead."""
+        zero-velocity interval of ``zupt_min_samples`` is closed, or the gait-cycle closures
+        hold ``cycle_min_samples``, the direction of their summed specific force instead."""
         zm, cm = self.config.zupt_min_samples, self.config.cycle_min_samples
         S = np.zeros(3)
         if zm > 0 and self._z_closed_n >= zm:
@@ -796,7 +797,8 @@ class CycleClosure:
         t = self._n
         self._R[t] = R_I
         self._C[t] = f if t == 0 else self._C[t - 1] + f
-        self._A[t] = np.einsum("sji,sj->si", R_I, f)
+        if self.acc_tol > 0:  # the sensor-frame force, only for cycle_acc_tol's test
+            self._A[t] = np.einsum("sji,sj->si", R_I, f)
         self._n += 1
         sums, n = np.zeros((S, 3)), np.zeros(S, int)
         base = max(0, self._n - keep)
