@@ -140,7 +140,7 @@ def test_the_view_test_is_the_cameras_in_fov_with_and_without_a_cropped_image():
     for cam_set, fast in (((cams[0], cams[1]), [True, True]), ((cropped,), [False])):
         oov = ArmOutOfView(OutOfViewConfig(), cam_set)
         assert oov._angle_only == fast
-        inside, margin = oov._in_view([T_HEAD @ c.T_head_cam for c in cam_set], P)
+        inside, margin = oov.in_view([T_HEAD @ c.T_head_cam for c in cam_set], P)
         want = np.zeros(len(P), bool)
         for c in cam_set:
             T = T_HEAD @ c.T_head_cam

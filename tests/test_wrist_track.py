@@ -57,10 +57,11 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _run(config: WristTrackConfig, frames: int, seen, elbow_seen=lambda k: False,
-         acc_bias=None, net_error_deg: float = 40.0):
+         acc_bias=None, net_error_deg: float = 40.0, in_view=None):
     """Feed the punch; the "network" has each upper arm ``net_error_deg`` off (about a fixed
-    axis). Returns per frame: (upper-arm direction error of the output, of the network,
-    weight) per side."""
+    axis). ``in_view(k, P)``: the cameras' (inside, margin) of the points P in frame k.
+    Returns per frame: (upper-arm direction error of the output, of the network, weight) per
+    side."""
     acc_bias = np.zeros(3) if acc_bias is None else acc_bias
     mounts = [_Mount(), _Mount(radial_dir_bone=(-1.0, 0.0, 0.0))]
     tr = WristTracker(config, mounts, FPS)
@@ -76,8 +77,9 @@ def _run(config: WristTrackConfig, frames: int, seen, elbow_seen=lambda k: False
         ws = np.array([seen(k)] * 2)
         es = np.array([elbow_seen(k)] * 2)
         net = np.einsum("ij,sjk->sik", wrong, R_up)
+        view = None if in_view is None else (lambda P, k=k: in_view(k, P))
         out = tr.step(a_world, R_fore, wrist, ws, es, SHOULDER, np.full(2, L_FORE),
-                      np.full(2, L_UP), net)
+                      np.full(2, L_UP), net, in_view=view)
         rows.append([(_angle_deg(out[s][:, 1], R_up[s][:, 1]),
                       _angle_deg(net[s][:, 1], R_up[s][:, 1]), tr.weight[s]) for s in (0, 1)])
     return np.array(rows)  # (frames, 2, 3)
@@ -101,6 +103,50 @@ def test_a_gap_is_bridged_by_the_imu_the_upper_arm_turns_to_the_true_elbow():
         assert err == pytest.approx(_blend_angle(w, net), abs=0.2)
     assert np.all(rows[:45, :, 2] == 0)  # seen frames: the network's own (the body fit's
     np.testing.assert_array_equal(rows[:45, :, 0], rows[:45, :, 1])  # eq. 14 uses the detections)
+
+
+def test_the_track_counts_more_where_the_cameras_contradict_the_network_and_not_it():
+    """``edge_std_m``: in the gap the tracker asks the cameras about two points, the network's
+    wrist (shoulder + its upper arm + the IMU forearm) and the track's. Where the network's is
+    in view near the edge and the track's outside, the weight is ``edge_std_m``'s; in every
+    other case, and with the option off, it is ``net_std_m``'s."""
+    asked = []
+
+    def view(inside, margin):
+        def f(k, P):
+            asked.append((k, np.array(P)))
+            return np.array(inside), np.array(margin, float)
+        return f
+
+    base = _run(WristTrackConfig(edge_std_m=0.0), 57, seen=lambda k: k < 45)
+    cases = {  # (network's wrist, track's wrist): inside, margin
+        "contradicted": ([True, False], [12.0, -np.inf]),
+        "network deep in view": ([True, False], [45.0, -np.inf]),
+        "track in view too": ([True, True], [12.0, 5.0]),
+        "network outside": ([False, False], [-np.inf, -np.inf]),
+    }
+    rows = {name: _run(WristTrackConfig(edge_std_m=0.3, edge_band_deg=30.0), 57,
+                       seen=lambda k: k < 45, in_view=view(*c)) for name, c in cases.items()}
+    gap = slice(45, 57)
+    for name in ("network deep in view", "track in view too", "network outside"):
+        np.testing.assert_allclose(rows[name][gap], base[gap], err_msg=name)
+    w_base, w = base[gap, :, 2], rows["contradicted"][gap, :, 2]
+    s2 = 0.035 ** 2 * (1 - w_base) / w_base  # the filter's variance, from w = n^2 / (n^2 + s^2)
+    np.testing.assert_allclose(w, 0.09 / (0.09 + s2), rtol=1e-9)
+    assert np.all(w > w_base + 0.3) and np.all(w > 0.9)
+    assert np.all(rows["contradicted"][gap, :, 0] < base[gap, :, 0] - 10)  # nearer the truth
+    assert np.all(rows["contradicted"][gap, :, 0] < 4.0)
+    np.testing.assert_array_equal(rows["contradicted"][:45], base[:45])  # seen: not asked
+    # the points asked about: the network's wrist and the track's (the true one, noise-free)
+    wrong = rotvec_to_matrix(np.array([math.radians(40.0), 0.0, 0.0]))
+    assert asked and all(k >= 45 for k, _ in asked)
+    for k, P in asked[-4:]:
+        t = k / FPS
+        s = min(range(2), key=lambda s: np.linalg.norm(P[1] - _arm(t, s)[3]))
+        R_up, R_fore, _, wrist = _arm(t, s)
+        net_wrist = SHOULDER[s] + L_UP * (wrong @ R_up)[:, 1] + L_FORE * R_fore[:, 1]
+        np.testing.assert_allclose(P[0], net_wrist, atol=1e-9)
+        assert np.linalg.norm(P[1] - wrist) < 0.02
 
 
 def test_the_bias_state_takes_up_the_gravity_an_orientation_error_leaks():
@@ -155,7 +201,8 @@ def test_a_nan_acceleration_ends_the_track_and_returns_the_network_arm():
 
 @pytest.mark.parametrize("kw", [{"meas_std_m": 0.0}, {"net_std_m": -1.0},
                                 {"acc_std_frac": float("nan")}, {"max_gap": 0},
-                                {"min_seen": True}, {"bias_walk": -0.1}])
+                                {"min_seen": True}, {"bias_walk": -0.1},
+                                {"edge_std_m": -0.1}, {"edge_band_deg": float("inf")}])
 def test_bad_settings_are_refused_in_one_line(kw):
     with pytest.raises(InputError, match="WristTrackConfig"):
         WristTrackConfig(**kw)

@@ -747,6 +747,9 @@ class Reconstructor:
                             if cfg.method == "ours" and cfg.out_of_view.enabled else None)
         self.wrists = (WristTracker(cfg.wrist_track, mounts[:2], fps)
                        if cfg.method == "ours" and cfg.wrist_track.enabled else None)
+        # WristTrackConfig.edge_std_m: the cameras' view, to weigh the track against the network
+        self._views = (self.out_of_view or ArmOutOfView(OutOfViewConfig(), rig.cameras)
+                       if self.wrists is not None and cfg.wrist_track.edge_std_m > 0 else None)
         if cfg.calibration and self.calib is None:
             raise InputError("--calibration-in", f"method {cfg.method!r} has no IMU calibration "
                              "to start from a saved one")
@@ -914,7 +917,7 @@ class Reconstructor:
                     bone_rot[UPPER_LIMB_IDX[:2]] = self.wrists.step(
                         a_world[:2], imu_res.R_world_bone[:2], J[_WRISTS], mv.valid[_WRISTS],
                         mv.valid[_ELBOWS], J[_SHOULDERS], bl[_FOREARM_BONES],
-                        bl[_UPPER_ARM_BONES], upper[:2])
+                        bl[_UPPER_ARM_BONES], upper[:2], in_view=self._in_view(frame))
                     arm_w = (float(self.wrists.weight[0]), float(self.wrists.weight[1]))
                 bone_given[UPPER_LIMB_IDX] = True
                 timings["orient_net"] = (time.perf_counter() - t3) * 1e3
@@ -1053,6 +1056,17 @@ class Reconstructor:
             return None  # the paper's visual-only baseline stays as it was
         self._standing_height = self._wearer.step(float(frame.T_world_head[2, 3]) - floor_z)
         return self._standing_height if cfg.enabled else None
+
+    def _in_view(self, frame):
+        """``ArmOutOfView.in_view`` for this frame's camera poses (None without
+        ``WristTrackConfig.edge_std_m`` or a finite headset pose)."""
+        if self._views is None:
+            return None
+        T = np.asarray(frame.T_world_head, float)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            return None
+        Ts = [T @ np.asarray(c.T_head_cam, float) for c in self._views.cameras]
+        return lambda P: self._views.in_view(Ts, P)
 
     def _body_cues(self, frame: Frame, joints: np.ndarray, valid: np.ndarray) -> dict:
         """The orientation network's body cues of this frame (``OrientFeatureBuilder.step``):

@@ -106,7 +106,7 @@ class ArmOutOfView:
     def reset(self) -> None:
         self.turn_deg = np.zeros(2)
 
-    def _in_view(self, T_world_cams: list[np.ndarray], P: np.ndarray
+    def in_view(self, T_world_cams: list[np.ndarray], P: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
         """For points P (N, 3): in any field of view (N,) and the largest margin
         ``half_fov - angle`` in degrees over the cameras whose view holds the point (-inf
@@ -143,7 +143,7 @@ class ArmOutOfView:
             return
         Ts = [T_head @ np.asarray(c.T_head_cam, float) for c in self.cameras]
         idx = [j for i in arms for j in _ARMS[i][1:3]]  # elbow, wrist of each candidate arm
-        inside_all, margin_all = self._in_view(Ts, J[idx])
+        inside_all, margin_all = self.in_view(Ts, J[idx])
         for k, i in enumerate(arms):
             s, e, w, ua = _ARMS[i]
             inside, margin = inside_all[2 * k:2 * k + 2], margin_all[2 * k:2 * k + 2]
@@ -157,7 +157,7 @@ class ArmOutOfView:
             R = geo.axis_angle(np.broadcast_to(axis / n, (len(self._phis), 3)), self._phis)
             elbows = J[s] + R @ u
             wrists = elbows + f
-            ins, _ = self._in_view(Ts, np.concatenate([elbows, wrists]))
+            ins, _ = self.in_view(Ts, np.concatenate([elbows, wrists]))
             out = np.flatnonzero(~ins[:len(R)] & ~ins[len(R):])
             if out.size == 0:
                 continue

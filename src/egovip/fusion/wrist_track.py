@@ -95,6 +95,13 @@ class WristTrackConfig:
     """The drift (m per frame and axis) assumed before the first measurement of it."""
     drift_rate: float = 0.3
     """Weight of a new drift sample in its running mean."""
+    edge_std_m: float = 0.3
+    """The network's elbow std (m per axis) in place of ``net_std_m`` where the cameras
+    contradict the network and not the track: the network's undetected wrist lies in a
+    field of view, less than ``edge_band_deg`` from its edge, and the track's wrist outside
+    every view (0: off). Chosen on three validation sets (docs/pipeline.md)."""
+    edge_band_deg: float = 30.0
+    """The band of ``edge_std_m`` (degrees inside a field of view's edge)."""
 
     def __post_init__(self) -> None:
         for name in ("meas_std_m", "acc_std_min", "bias_std0", "vel_std0", "net_std_m",
@@ -102,7 +109,7 @@ class WristTrackConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise InputError(f"WristTrackConfig.{name}", f"must be a positive number, got {v!r}")
-        for name in ("acc_std_frac", "bias_walk"):
+        for name in ("acc_std_frac", "bias_walk", "edge_std_m", "edge_band_deg"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise InputError(f"WristTrackConfig.{name}", f"must be a number >= 0, got {v!r}")
@@ -230,14 +237,16 @@ class WristTracker:
 
     def step(self, a_world: np.ndarray, R_forearm: np.ndarray, wrist: np.ndarray,
              wrist_seen: np.ndarray, elbow_seen: np.ndarray, shoulder: np.ndarray,
-             l_forearm: np.ndarray, l_upper_arm: np.ndarray, R_upper_arm: np.ndarray
-             ) -> np.ndarray:
+             l_forearm: np.ndarray, l_upper_arm: np.ndarray, R_upper_arm: np.ndarray,
+             in_view=None) -> np.ndarray:
         """One frame for both wrists (l, r).
 
         a_world (2, 3) the sensors' world acceleration (m/s^2, gravity removed); R_forearm
         (2, 3, 3) the forearms' IMU rotations; wrist (2, 3) the multi-view wrists (used where
         ``wrist_seen``); elbow_seen (2,); shoulder (2, 3); l_forearm, l_upper_arm (2,) bone
-        lengths; R_upper_arm (2, 3, 3) the network's upper arms. Returns the upper arms (a new
+        lengths; R_upper_arm (2, 3, 3) the network's upper arms; in_view, for
+        ``edge_std_m``: a function of points (N, 3) giving (inside (N,), margin (N,) in
+        degrees), ``ArmOutOfView.in_view`` for this frame. Returns the upper arms (a new
         array), turned where a gap is bridged (``self.weight``)."""
         cfg = self.config
         out = np.array(R_upper_arm, dtype=float)
@@ -301,15 +310,23 @@ class WristTracker:
                     or not all(math.isfinite(c) for c in sh[i])):
                 continue
             s2 = max(self._P[i][0], self.innov2[i] + self.drift2[i] * self._gap[i] ** 2)
-            w = cfg.net_std_m ** 2 / (cfg.net_std_m ** 2 + s2)
             p = self._x[i][0]
+            s_net = cfg.net_std_m
+            U = out[i].tolist()
+            d0 = [U[0][1], U[1][1], U[2][1]]
+            if cfg.edge_std_m > 0 and in_view is not None:
+                lu = float(l_upper_arm[i])
+                pts = np.array([[sh[i][k] + lu * d0[k] + lf * d_f[k] for k in range(3)],
+                                [p[k] - lever[k] for k in range(3)]])
+                inside, margin = in_view(pts)
+                if inside[0] and margin[0] < cfg.edge_band_deg and not inside[1]:
+                    s_net = cfg.edge_std_m
+            w = s_net ** 2 / (s_net ** 2 + s2)
             # the elbow l_f behind the wrist (p - lever) along the forearm, from the shoulder
             d_to = [p[k] - lever[k] - lf * d_f[k] - sh[i][k] for k in range(3)]
             n = math.sqrt(d_to[0] ** 2 + d_to[1] ** 2 + d_to[2] ** 2)
             if n < 1e-6:
                 continue
-            U = out[i].tolist()
-            d0 = [U[0][1], U[1][1], U[2][1]]
             dn = [(1.0 - w) * d0[k] + w * d_to[k] / n for k in range(3)]
             nn = math.sqrt(dn[0] ** 2 + dn[1] ** 2 + dn[2] ** 2)
             if nn < 1e-6:
