@@ -822,8 +822,15 @@ def test_wrist_imus_bridge_the_arms_a_detector_loses_in_a_punch(tmp_path):
         else:
             assert np.all(weight == 0)
     lost_on, lost_off = errors[True][hide].mean(), errors[False][hide].mean()
-    assert lost_on < 0.92 * lost_off, (lost_on, lost_off)  # measured 17.9 against 20.7 cm
+    assert lost_on < 0.92 * lost_off, (lost_on, lost_off)  # measured 12.5 against 19.2 cm
     assert errors[True].mean() < errors[False].mean()
+    # the arms left the view, and the network's undetected wrists near its edge are what the
+    # cameras contradict (WristTrackConfig.edge_std_m): without that rule the track counts less
+    rec = Reconstructor(cap.rig, _config("ours", wrist_track=WristTrackConfig(edge_std_m=0.0)),
+                        fps=cap.fps)
+    res = rec.run(cap, detections=det, progress=False)
+    lost_plain = np.linalg.norm(res.joints - gt["joints"], axis=-1)[hide].mean()
+    assert lost_on < 0.85 * lost_plain < lost_off, (lost_on, lost_plain, lost_off)  # 16.6 cm
 
 
 def test_seen_wrists_fused_with_the_forearm_imu_bring_the_arms_closer(tmp_path):
