@@ -228,9 +228,12 @@ def test_the_tracker_reports_its_sensor_estimate_and_std_where_it_acts():
                 np.array([k < 45] * 2), np.zeros(2, bool), SHOULDER, np.full(2, L_FORE),
                 np.full(2, L_UP), R_up)
         for s in (0, 1):
-            assert (tr.sigma[s] is None) == (tr.weight[s] == 0) == (tr.sensor_pos[s] is None)
+            assert ((tr.sigma[s] is None) == (tr.weight[s] == 0) == (tr.sensor_pos[s] is None)
+                    == (tr.reach_m[s] is None))
+            assert not tr.edge[s]  # no cameras given
             if tr.sigma[s] is not None:
                 acted += 1
+                assert abs(tr.reach_m[s]) < 0.02  # the track's elbow fits the arm
                 err = np.linalg.norm(np.asarray(tr.sensor_pos[s]) - _sensor(t, s, mounts[s]))
                 assert err < min(2 * tr.sigma[s], 0.02), (k, s, err, tr.sigma[s])
     assert acted == 24  # both arms, all 12 gap frames

@@ -185,6 +185,10 @@ class WristTracker:
         #: benchmarks/wrist_track_stats.py), else None
         self.sigma: list[float | None] = [None, None]
         self.sensor_pos: list[list[float] | None] = [None, None]
+        #: where ``weight`` > 0: the track's elbow's distance from the shoulder minus the upper
+        #: arm's length (m; 0 for a track that fits the arm), and whether ``edge_std_m`` set it
+        self.reach_m: list[float | None] = [None, None]
+        self.edge = [False, False]
 
     def _propagate(self, x: list[list[float]], a0: list[float], a1: list[float]) -> None:
         """The state mean one frame on (in place)."""
@@ -253,6 +257,8 @@ class WristTracker:
         self.weight = [0.0, 0.0]
         self.sigma = [None, None]
         self.sensor_pos = [None, None]
+        self.reach_m = [None, None]
+        self.edge = [False, False]
         acc = np.asarray(a_world, float).tolist()
         Rf = np.asarray(R_forearm, float).tolist()
         wr = np.asarray(wrist, float).tolist()
@@ -335,4 +341,6 @@ class WristTracker:
             self.weight[i] = w
             self.sigma[i] = math.sqrt(s2)
             self.sensor_pos[i] = list(p)
+            self.reach_m[i] = n - float(l_upper_arm[i])
+            self.edge[i] = s_net != cfg.net_std_m
         return out
