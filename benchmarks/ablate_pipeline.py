@@ -121,7 +121,7 @@ def without_depth_scale(det, rig):
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
          "infer", "mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
          "oracle-thighs", "oracle-spine", "leg-prior", "balance", "no-wrist-track",
-         "no-arm-fusion", "no-refeature"}
+         "no-arm-fusion", "no-refeature", "no-thigh-mirror"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -299,6 +299,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
     cfg = ReconstructorConfig(
         method=method, fit_shape=False, pose_params=False, orient_net=orient_net,
         infer_hidden_middle="infer" in parts, orient_mirror="mirror" in parts,
+        orient_mirror_thighs="no-thigh-mirror" not in parts,
         calibration_passes=2 if "two-pass" in parts else 1,
         orient_refeature="no-refeature" not in parts,
         orient_hold_frames=0 if "no-hold" in parts else ReconstructorConfig.orient_hold_frames,

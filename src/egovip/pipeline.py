@@ -235,6 +235,11 @@ class ReconstructorConfig:
     mean of the two, an exactly left-right symmetric estimator. Off by default: it gains
     0.06 cm on the validation captures (4.64 -> 4.58) for 0.2-0.9 ms more a frame, which can
     take the stages after the detector over the 5 ms budget on a busy machine."""
+    orient_mirror_thighs: bool = True
+    """The mirror pass for the thighs alone (egovip addition, docs/orient_net.md;
+    ``OrientationNetwork.mirror_thighs``): the mirrored window goes through the shipped
+    file's thighs' branch only (about 0.1 ms a frame), and the thighs' outputs are the mean
+    of the two. Chosen on the validation sets; ignored with ``orient_mirror``."""
     orient_hold_frames: int = 2
     """An upper bone seen and then lost by the detector keeps its last visual direction as
     the orientation network's input for up to this many frames (egovip addition,
@@ -765,7 +770,8 @@ class Reconstructor:
             if not path.is_file():
                 raise InputError(path, "orientation network not found (train one with egovip "
                                  "train orient, or pass --orient-net)")
-            self._orient = OrientationNetwork.from_file(path, mirror=cfg.orient_mirror)
+            self._orient = OrientationNetwork.from_file(path, mirror=cfg.orient_mirror,
+                                                        mirror_thighs=cfg.orient_mirror_thighs)
         body_cues = bool(getattr(self._orient, "body_cues", False))
         if body_cues and cfg.floor.floor_z is None:
             raise InputError("orientation network", "takes body cues (head and hip heights), "

@@ -399,6 +399,28 @@ def _prune(nodes: list, inits: list, output: str) -> tuple[list, list]:
     return keep[::-1], [t for t in inits if t.name in need]
 
 
+def thigh_branch_onnx(path: str | Path) -> bytes | None:
+    """The thighs' network of a limb-split file (``compose_limb_split_onnx``) as a model of
+    its own (serialized, input ``x``, output ``y`` with the 36 outputs of that network, whose
+    thigh blocks are the file's), or None for a file of one network. The thighs' mirror pass
+    (``OrientationNetwork.mirror_thighs``) runs only this branch on the mirrored window."""
+    import onnx
+    from onnx import helper
+
+    m = onnx.load(str(path))
+    meta = {q.key: q.value for q in m.metadata_props}
+    produced = {o for n in m.graph.node for o in n.output}
+    out = next((t for t in ("legs/legs/y", "legs/y") if t in produced), None)
+    if "limbs" not in meta or out is None:
+        return None
+    nodes, inits = _prune(list(m.graph.node), list(m.graph.initializer), out)
+    nodes.append(helper.make_node("Identity", [out], ["y"]))
+    graph = helper.make_graph(nodes, "thigh_branch", [m.graph.input[0]], [m.graph.output[0]],
+                              inits)
+    model = helper.make_model(graph, opset_imports=list(m.opset_import), ir_version=m.ir_version)
+    return model.SerializeToString()
+
+
 def compose_limb_split_onnx(arms_path: str | Path, legs_path: str | Path, path: str | Path,
                             metadata: dict | None = None) -> Path:
     """One ONNX file from two exported orientation networks: the upper arms' outputs of
@@ -548,12 +570,19 @@ class OrientationNetwork:
     """
 
     def __init__(self, session, window: int, fps: float | None, metadata: dict[str, str],
-                 n_features: int = N_FEATURES, step_session=None, mirror: bool = False):
+                 n_features: int = N_FEATURES, step_session=None, mirror: bool = False,
+                 thigh_session=None, mirror_thighs: bool = False):
         self._session = session
         #: mirror test-time augmentation: every window also goes in mirrored
         #: (``orient_data.mirror_features``) and the output is the mean of the direct one and
         #: the mirrored one mapped back (egovip addition; docs/orient_net.md)
         self.mirror = bool(mirror)
+        #: the mirror pass for the thighs alone (egovip addition; ignored with ``mirror``):
+        #: the mirrored window goes through ``thigh_session`` (the thighs' branch of a
+        #: limb-split file, ``thigh_branch_onnx``; else the whole model) and only the thighs'
+        #: outputs are averaged
+        self.mirror_thighs = bool(mirror_thighs) and not self.mirror
+        self._thigh_session = thigh_session
         #: a session of the same model with the batch fixed to 1 for ``step`` (its shape
         #: computations fold away: 0.54 against 0.64 ms a call, measured); else ``session``
         self._step_session = step_session or session
@@ -571,11 +600,12 @@ class OrientationNetwork:
         self._count = 0
 
     @classmethod
-    def from_file(cls, path: str | Path, threads: int = 1,
-                  mirror: bool = False) -> OrientationNetwork:
+    def from_file(cls, path: str | Path, threads: int = 1, mirror: bool = False,
+                  mirror_thighs: bool = False) -> OrientationNetwork:
         """Load ``orient_net.onnx`` (written by ``export_onnx``); ``threads`` intra-op threads
         (1 is fastest for this small model); ``mirror``: the mirror test-time augmentation
-        (``OrientationNetwork.mirror``)."""
+        (``OrientationNetwork.mirror``); ``mirror_thighs``: the same for the thighs alone
+        (``OrientationNetwork.mirror_thighs``)."""
         import onnxruntime as ort
 
         path = require_file(path, "orientation network")
@@ -605,8 +635,14 @@ class OrientationNetwork:
             opts.add_free_dimension_override_by_name(inp.shape[0], 2 if one_call else 1)
             step_session = ort.InferenceSession(str(path), opts,
                                                 providers=["CPUExecutionProvider"])
+        thigh_session = None
+        if mirror_thighs and not mirror:
+            branch = thigh_branch_onnx(path)
+            if branch is not None:
+                thigh_session = ort.InferenceSession(branch, opts,
+                                                     providers=["CPUExecutionProvider"])
         return cls(session, int(meta.get("window", WINDOW)), fps, meta, int(inp.shape[2]),
-                   step_session, mirror)
+                   step_session, mirror, thigh_session, mirror_thighs)
 
     def reset(self) -> None:
         self._count = 0
@@ -676,6 +712,12 @@ class OrientationNetwork:
         w = self.window_features()
         if not self.mirror:
             y = self._step_session.run(None, {"x": w[None]})[0][0]
+            if self.mirror_thighs:
+                wm = mirror_features(w)[None]
+                ym = (self._thigh_session.run(None, {"x": wm})[0] if self._thigh_session
+                      is not None else self._run_one(wm))
+                y = y.copy()
+                y[THIGH_OUTPUTS] = 0.5 * (y[THIGH_OUTPUTS] + mirror_outputs(ym)[0][THIGH_OUTPUTS])
             return decode_output(y, R_world_root)
         if self.quantized:
             y = np.concatenate([self._run_one(w[None]), self._run_one(mirror_features(w)[None])])
@@ -701,4 +743,13 @@ class OrientationNetwork:
         y = raw(windows)
         if self.mirror:
             y = 0.5 * (y + mirror_outputs(raw(mirror_features(windows))))
+        elif self.mirror_thighs:
+            wm = mirror_features(windows)
+            if self._thigh_session is not None:
+                ym = np.concatenate([self._thigh_session.run(None, {"x": w[None]})[0]
+                                     for w in wm])
+            else:
+                ym = raw(wm)
+            y = y.copy()
+            y[:, THIGH_OUTPUTS] = 0.5 * (y[:, THIGH_OUTPUTS] + mirror_outputs(ym)[:, THIGH_OUTPUTS])
         return decode_output(y, R_world_root)
