@@ -229,22 +229,38 @@ def mirror_features(x: np.ndarray) -> np.ndarray:
     if x.shape[-1] not in (N_FEATURES, N_FEATURES + N_BODY_CUES):
         raise InputError("mirror_features", f"features must be (..., {N_FEATURES} or "
                          f"{N_FEATURES + N_BODY_CUES}), got {x.shape}")
-    lead = x.shape[:-1]
-    S = np.array([-1.0, 1.0, 1.0], dtype=x.dtype)
-    out = x.copy()
-    R = x[..., ROT].reshape(*lead, 4, 3, 3)
-    out[..., ROT] = (R * S[:, None] * S)[..., BONE4_MIRROR, :, :].reshape(*lead, 36)
-    w = x[..., OMEGA].reshape(*lead, 4, 3)
-    out[..., OMEGA] = (-w * S)[..., BONE4_MIRROR, :].reshape(*lead, 12)
-    a = x[..., ACC].reshape(*lead, 4, 3)
-    out[..., ACC] = (a * S)[..., BONE4_MIRROR, :].reshape(*lead, 12)
-    d = x[..., VIS_DIR].reshape(*lead, 4, 3)
-    seen = np.linalg.norm(d, axis=-1, keepdims=True) > 0.5  # the skip's own seen test
-    out[..., VIS_DIR] = np.where(seen, d * S, d)[..., BONE4_MIRROR, :].reshape(*lead, 12)
-    if x.shape[-1] == N_FEATURES + N_BODY_CUES:
-        out[..., BODY_CUES.start] = -x[..., BODY_CUES.start]  # head velocity x; y, z and
-        # the heights keep their values
+    # all of it but the unseen code is a signed permutation of the columns (_MIRROR_COLS)
+    perm, sign = _MIRROR_COLS[x.shape[-1]]
+    out = x[..., perm] * sign.astype(x.dtype, copy=False)
+    d = x[..., VIS_DIR].reshape(*x.shape[:-1], 4, 3)
+    unseen = ~(np.linalg.norm(d, axis=-1) > 0.5)[..., BONE4_MIRROR]  # the skip's own seen test
+    if unseen.any():
+        vis = out[..., VIS_DIR].reshape(d.shape)
+        vis[unseen] = d[..., BONE4_MIRROR, :][unseen]  # 1e-3 (1, 1, 1) stays as it is
+        out[..., VIS_DIR] = vis.reshape(*x.shape[:-1], 12)
     return out
+
+
+def _mirror_columns(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``mirror_features`` as column indices and signs for ``n`` features: ``out[..., k] =
+    sign[k] x[..., perm[k]]`` (the seen visual directions; the unseen code is put back)."""
+    S = np.array([-1.0, 1.0, 1.0])
+    perm, sign = np.arange(n), np.ones(n)
+    for b in range(4):
+        src = BONE4_MIRROR[b]
+        for i in range(3):
+            for j in range(3):
+                perm[ROT.start + 9 * b + 3 * i + j] = ROT.start + 9 * src + 3 * i + j
+                sign[ROT.start + 9 * b + 3 * i + j] = S[i] * S[j]
+            for block, s_i in ((OMEGA, -S[i]), (ACC, S[i]), (VIS_DIR, S[i])):
+                perm[block.start + 3 * b + i] = block.start + 3 * src + i
+                sign[block.start + 3 * b + i] = s_i
+    if n == N_FEATURES + N_BODY_CUES:
+        sign[BODY_CUES.start] = -1.0  # head velocity x; y, z and the heights keep their values
+    return perm, sign
+
+
+_MIRROR_COLS = {n: _mirror_columns(n) for n in (N_FEATURES, N_FEATURES + N_BODY_CUES)}
 
 
 def mirror_outputs(y: np.ndarray) -> np.ndarray:
