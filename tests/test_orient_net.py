@@ -624,7 +624,7 @@ def test_the_thighs_mirror_pass_averages_the_thighs_alone_through_their_branch(t
     """``mirror_thighs``: on a limb-split file the mirrored window goes through the thighs'
     branch only (``thigh_branch_onnx``, the legs network exactly); the thighs are those of the
     full mirror pass and left-right symmetric, the arms those of the plain network; online ==
-    offline. A one-network file has no branch and runs the whole network for the thighs."""
+    offline. A one-network file has no branch and runs as without the option."""
     import onnxruntime as ort
 
     from egovip.fusion.orient_net import THIGH_OUTPUTS, compose_limb_split_onnx, thigh_branch_onnx
@@ -647,24 +647,27 @@ def test_the_thighs_mirror_pass_averages_the_thighs_alone_through_their_branch(t
     thigh_bones = [i for i, b in enumerate(od.UPPER_BONES) if "thigh" in b]
     arm_bones = [i for i, b in enumerate(od.UPPER_BONES) if "arm" in b]
     assert len(THIGH_OUTPUTS) == 9 * len(thigh_bones) == 18
-    for path, has_branch in ((split, True), (pa, False)):
-        plain = OrientationNetwork.from_file(path)
-        full = OrientationNetwork.from_file(path, mirror=True)
-        half = OrientationNetwork.from_file(path, mirror_thighs=True)
-        assert half.mirror_thighs and (half._thigh_session is not None) == has_branch
-        assert not OrientationNetwork.from_file(path, mirror=True, mirror_thighs=True).mirror_thighs
-        R_half, R_full = half.run(f0.x, f0.R_world_root), full.run(f0.x, f0.R_world_root)
-        R_plain = plain.run(f0.x, f0.R_world_root)
-        np.testing.assert_allclose(R_half[:, thigh_bones], R_full[:, thigh_bones], atol=1e-6)
-        np.testing.assert_array_equal(R_half[:, arm_bones], R_plain[:, arm_bones])
-        assert np.degrees(geo.relative_angle(R_half[:, thigh_bones],
-                                             R_plain[:, thigh_bones])).max() > 0.5
-        # the thighs are left-right symmetric: the mirrored capture's, mapped back, are the same
-        R_m = (S @ half.run(f1.x, R_root1) @ S)[:, od.BONE4_MIRROR]
-        assert np.degrees(geo.relative_angle(R_m[:, thigh_bones], R_half[:, thigh_bones])).max() < 0.01
-        half.reset()
-        R_step = np.stack([half.step(f0.x[t], f0.R_world_root[t]) for t in range(seq.n_frames)])
-        assert np.degrees(geo.relative_angle(R_step, R_half)).max() < 0.01
+    single = OrientationNetwork.from_file(pa, mirror_thighs=True)
+    assert not single.mirror_thighs
+    np.testing.assert_array_equal(single.run(f0.x, f0.R_world_root),
+                                  OrientationNetwork.from_file(pa).run(f0.x, f0.R_world_root))
+    plain = OrientationNetwork.from_file(split)
+    full = OrientationNetwork.from_file(split, mirror=True)
+    half = OrientationNetwork.from_file(split, mirror_thighs=True)
+    assert half.mirror_thighs and half._thigh_session is not None
+    assert not OrientationNetwork.from_file(split, mirror=True, mirror_thighs=True).mirror_thighs
+    R_half, R_full = half.run(f0.x, f0.R_world_root), full.run(f0.x, f0.R_world_root)
+    R_plain = plain.run(f0.x, f0.R_world_root)
+    np.testing.assert_allclose(R_half[:, thigh_bones], R_full[:, thigh_bones], atol=1e-6)
+    np.testing.assert_array_equal(R_half[:, arm_bones], R_plain[:, arm_bones])
+    assert np.degrees(geo.relative_angle(R_half[:, thigh_bones],
+                                         R_plain[:, thigh_bones])).max() > 0.5
+    # the thighs are left-right symmetric: the mirrored capture's, mapped back, are the same
+    R_m = (S @ half.run(f1.x, R_root1) @ S)[:, od.BONE4_MIRROR]
+    assert np.degrees(geo.relative_angle(R_m[:, thigh_bones], R_half[:, thigh_bones])).max() < 0.01
+    half.reset()
+    R_step = np.stack([half.step(f0.x[t], f0.R_world_root[t]) for t in range(seq.n_frames)])
+    assert np.degrees(geo.relative_angle(R_step, R_half)).max() < 0.01
 
 
 def test_body_cue_network_onnx(tmp_path, seq):

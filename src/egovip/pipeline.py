@@ -239,7 +239,9 @@ class ReconstructorConfig:
     """The mirror pass for the thighs alone (egovip addition, docs/orient_net.md;
     ``OrientationNetwork.mirror_thighs``): the mirrored window goes through the shipped
     file's thighs' branch only (about 0.1 ms a frame), and the thighs' outputs are the mean
-    of the two. Chosen on the validation sets; ignored with ``orient_mirror``."""
+    of the two. Chosen on the validation sets; ignored with ``orient_mirror``, and by a
+    network file of one network (the paper-feature one used without a floor, where it was
+    0.02 cm worse), which has no thighs' branch."""
     orient_hold_frames: int = 2
     """An upper bone seen and then lost by the detector keeps its last visual direction as
     the orientation network's input for up to this many frames (egovip addition,

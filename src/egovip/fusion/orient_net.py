@@ -579,9 +579,9 @@ class OrientationNetwork:
         self.mirror = bool(mirror)
         #: the mirror pass for the thighs alone (egovip addition; ignored with ``mirror``):
         #: the mirrored window goes through ``thigh_session`` (the thighs' branch of a
-        #: limb-split file, ``thigh_branch_onnx``; else the whole model) and only the thighs'
-        #: outputs are averaged
-        self.mirror_thighs = bool(mirror_thighs) and not self.mirror
+        #: limb-split file, ``thigh_branch_onnx``) and only the thighs' outputs are averaged.
+        #: A file of one network has no such branch and runs without it (``from_file``)
+        self.mirror_thighs = bool(mirror_thighs) and not self.mirror and thigh_session is not None
         self._thigh_session = thigh_session
         #: a session of the same model with the batch fixed to 1 for ``step`` (its shape
         #: computations fold away: 0.54 against 0.64 ms a call, measured); else ``session``
@@ -604,8 +604,9 @@ class OrientationNetwork:
                   mirror_thighs: bool = False) -> OrientationNetwork:
         """Load ``orient_net.onnx`` (written by ``export_onnx``); ``threads`` intra-op threads
         (1 is fastest for this small model); ``mirror``: the mirror test-time augmentation
-        (``OrientationNetwork.mirror``); ``mirror_thighs``: the same for the thighs alone
-        (``OrientationNetwork.mirror_thighs``)."""
+        (``OrientationNetwork.mirror``); ``mirror_thighs``: the same for the thighs alone,
+        through the file's thighs' branch (``OrientationNetwork.mirror_thighs``; a file of one
+        network has none, and runs without it: its thighs were not chosen with it)."""
         import onnxruntime as ort
 
         path = require_file(path, "orientation network")
@@ -713,9 +714,7 @@ class OrientationNetwork:
         if not self.mirror:
             y = self._step_session.run(None, {"x": w[None]})[0][0]
             if self.mirror_thighs:
-                wm = mirror_features(w)[None]
-                ym = (self._thigh_session.run(None, {"x": wm})[0] if self._thigh_session
-                      is not None else self._run_one(wm))
+                ym = self._thigh_session.run(None, {"x": mirror_features(w)[None]})[0]
                 y = y.copy()
                 y[THIGH_OUTPUTS] = 0.5 * (y[THIGH_OUTPUTS] + mirror_outputs(ym)[0][THIGH_OUTPUTS])
             return decode_output(y, R_world_root)
@@ -743,13 +742,9 @@ class OrientationNetwork:
         y = raw(windows)
         if self.mirror:
             y = 0.5 * (y + mirror_outputs(raw(mirror_features(windows))))
-        elif self.mirror_thighs:
-            wm = mirror_features(windows)
-            if self._thigh_session is not None:
-                ym = np.concatenate([self._thigh_session.run(None, {"x": w[None]})[0]
-                                     for w in wm])
-            else:
-                ym = raw(wm)
+        elif self.mirror_thighs:  # one window a call, as step() (an int8 branch)
+            ym = np.concatenate([self._thigh_session.run(None, {"x": w[None]})[0]
+                                 for w in mirror_features(windows)])
             y = y.copy()
             y[:, THIGH_OUTPUTS] = 0.5 * (y[:, THIGH_OUTPUTS] + mirror_outputs(ym)[:, THIGH_OUTPUTS])
         return decode_output(y, R_world_root)
