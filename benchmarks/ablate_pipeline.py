@@ -39,6 +39,8 @@ Variants (comma separated; combine with ``+``, e.g. ``no-floor+oracle-upper``):
   keep the foot on the floor.
 * ``balance=W``: ``BalanceConfig.weight`` W instead of the shipped one (``balance=0``: off,
   as before session 16): the quiet-standing balance prior's pull on the unseen thighs.
+* ``thigh-mirror``: the orientation network's mirror pass for the thighs alone
+  (``ReconstructorConfig.orient_mirror_thighs``, off by default).
 * ``no-wrist-track``: without the wrist IMUs bridging the detector's arm gaps (as before
   session 17; ``WristTrackConfig``). ``wrist.FIELD=V``: that ``WristTrackConfig`` field V
   instead (``wrist.net_std_m=0.03``); ``mv.FIELD=V`` the same for ``MultiViewConfig``,
@@ -121,7 +123,7 @@ def without_depth_scale(det, rig):
 KNOWN = {"base", "no-prior", "prior-once", "no-floor", "no-stature", "no-depth-scale", "no-hip-rescale",
          "infer", "mirror", "no-hold", "two-pass", "oracle-rw", "oracle-upper", "oracle-arms",
          "oracle-thighs", "oracle-spine", "leg-prior", "balance", "no-wrist-track",
-         "no-arm-fusion", "no-refeature", "no-thigh-mirror"}
+         "no-arm-fusion", "no-refeature", "thigh-mirror"}
 
 
 class _TrueOffsets(ImuCalibration):
@@ -299,7 +301,7 @@ def run_variant(folder: Path, variant: str, method: str, detections: str,
     cfg = ReconstructorConfig(
         method=method, fit_shape=False, pose_params=False, orient_net=orient_net,
         infer_hidden_middle="infer" in parts, orient_mirror="mirror" in parts,
-        orient_mirror_thighs="no-thigh-mirror" not in parts,
+        orient_mirror_thighs="thigh-mirror" in parts,
         calibration_passes=2 if "two-pass" in parts else 1,
         orient_refeature="no-refeature" not in parts,
         orient_hold_frames=0 if "no-hold" in parts else ReconstructorConfig.orient_hold_frames,

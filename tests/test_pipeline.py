@@ -293,16 +293,16 @@ def test_cli_reconstruct_and_eval_json(cap8, gt_det, tmp_path, capsys):
     assert seen.any()
     moved = np.linalg.norm(a.joints[:, wrists] - b.joints[:, wrists], axis=-1) > 1e-6
     assert moved[seen].mean() > 0.75  # the fusion moves most seen wrists (0.87; the gate, the rest)
-    # --no-thigh-mirror: saved with the result, changes the thighs only
-    assert load_result(fused).config["reconstructor"]["orient_mirror_thighs"] is True
+    # --thigh-mirror: saved with the result, changes the thighs only
+    assert load_result(fused).config["reconstructor"]["orient_mirror_thighs"] is False
     assert main(["reconstruct", str(cap8.path), "--out", str(off), "--method", "ours",
-                 "--detections", str(det), "--no-shape", "--no-thigh-mirror"]) == 0
+                 "--detections", str(det), "--no-shape", "--thigh-mirror"]) == 0
     c = load_result(off)
-    assert c.config["reconstructor"]["orient_mirror_thighs"] is False
+    assert c.config["reconstructor"]["orient_mirror_thighs"] is True
     thighs = [sk.LIMB_BONES.index("l_thigh"), sk.LIMB_BONES.index("r_thigh")]
     assert np.abs(c.bone_rot[:, thighs] - a.bone_rot[:, thighs]).max() > 1e-4
     # both flags are for ours only: ours8 refuses each in one line and writes nothing
-    for flag in ("--no-wrist-track", "--no-arm-fusion", "--no-thigh-mirror"):
+    for flag in ("--no-wrist-track", "--no-arm-fusion", "--thigh-mirror"):
         capsys.readouterr()
         assert main(["reconstruct", str(cap8.path), "--out", str(bad), "--detections",
                      str(det), "--method", "ours8", flag]) == 2

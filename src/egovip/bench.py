@@ -173,11 +173,13 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
         cap = capture_io.load(out)
         frames_in = [frame_from_capture(cap, i) for i in range(cap.n_frames)]
         # ``ours`` also once with the orientation network's mirror pass (its test-time
-        # augmentation, docs/orient_net.md): its cost in the same run. One configuration after
+        # augmentation, docs/orient_net.md), and once with it for the thighs alone: their
+        # cost in the same run. One configuration after
         # the other: stepping them frame by frame in turn was measured to slow every stage
         # (the detector 17 -> 44 ms: each Reconstructor's ONNX Runtime threads spin after
         # their run and take the cores from the next one's).
         runs = [("ours", "ours", {}), ("ours, mirror pass", "ours", {"orient_mirror": True}),
+                ("ours, thighs' mirror pass", "ours", {"orient_mirror_thighs": True}),
                 ("ours8", "ours8", {}), ("hg3d", "hg3d", {})]
         if orient_net:
             runs.insert(1, (f"ours, {orient_net}", "ours", {"orient_net": orient_net}))
@@ -228,10 +230,11 @@ def run_bench_pipeline(frames: int = 90, json_out: str | None = None,
             a, b = rows.get(f"ours, {orient_net}: {stage}"), rows.get(f"ours: {stage}")
             if a and b:
                 lines.append(f"ours {stage}: {orient_net} / shipped = {a / b:.2f}x")
-    mirror = rows.get("ours, mirror pass: orient_net")
-    if mirror and rows.get("ours: orient_net"):
-        lines.append(f"orientation network stage: mirror pass / one pass = "
-                     f"{mirror / rows['ours: orient_net']:.2f}x")
+    for label in ("mirror pass", "thighs' mirror pass"):
+        mirror = rows.get(f"ours, {label}: orient_net")
+        if mirror and rows.get("ours: orient_net"):
+            lines.append(f"orientation network stage: {label} / one pass = "
+                         f"{mirror / rows['ours: orient_net']:.2f}x")
     lines += notes
     if json_out:
         Path(json_out).write_text(json.dumps(results, indent=2))

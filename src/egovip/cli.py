@@ -336,8 +336,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                     raise InputError("--out-of-view-band", "must be a finite number of degrees "
                                      f">= 0 (0: off), got {band!r}")
                 extra["out_of_view"] = OutOfViewConfig(edge_band_deg=band)
-            if args.no_thigh_mirror and args.method != "ours":
-                raise InputError("--no-thigh-mirror", f"only for --method ours (method "
+            if args.thigh_mirror and args.method != "ours":
+                raise InputError("--thigh-mirror", f"only for --method ours (method "
                                  f"{args.method!r} has no orientation network)")
             if args.no_wrist_track:
                 from egovip.fusion.wrist_track import WristTrackConfig
@@ -356,7 +356,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             cfg = ReconstructorConfig(method=args.method, detector=args.detector, **extra,
                                       orient_net=args.orient_net, detector_threads=args.threads,
                                       orient_mirror=args.orient_mirror,
-                                      orient_mirror_thighs=not args.no_thigh_mirror,
+                                      orient_mirror_thighs=args.thigh_mirror,
                                       calibration_passes=args.calibration_passes,
                                       fit_shape=not args.no_shape, pose_params=not args.no_shape,
                                       calibration=args.calibration_in)
@@ -794,9 +794,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--orient-mirror", action="store_true",
                     help="also run the orientation network on the mirrored window and average "
                          "(0.2-0.9 ms more a frame; docs/orient_net.md)")
-    rc.add_argument("--no-thigh-mirror", action="store_true",
-                    help="ours: without the thighs' mirror pass (on by default; "
-                         "docs/orient_net.md)")
+    rc.add_argument("--thigh-mirror", action="store_true",
+                    help="ours: the orientation network's mirror pass for the thighs alone "
+                         "(0.4 ms more a frame; docs/orient_net.md)")
     rc.add_argument("--balance-weight", type=float, default=None, metavar="W",
                     help="ours: the quiet-standing balance prior's pull on the unseen thighs, "
                          "0-1 (default 0.35; 0: off, the paper's method; docs/pipeline.md)")

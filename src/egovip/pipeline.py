@@ -235,13 +235,15 @@ class ReconstructorConfig:
     mean of the two, an exactly left-right symmetric estimator. Off by default: it gains
     0.06 cm on the validation captures (4.64 -> 4.58) for 0.2-0.9 ms more a frame, which can
     take the stages after the detector over the 5 ms budget on a busy machine."""
-    orient_mirror_thighs: bool = True
-    """The mirror pass for the thighs alone (egovip addition, docs/orient_net.md;
+    orient_mirror_thighs: bool = False
+    """The mirror pass for the thighs alone (egovip option, docs/orient_net.md;
     ``OrientationNetwork.mirror_thighs``): the mirrored window goes through the shipped
-    file's thighs' branch only (about 0.1 ms a frame), and the thighs' outputs are the mean
-    of the two. Chosen on the validation sets; ignored with ``orient_mirror``, and by a
-    network file of one network (the paper-feature one used without a floor, where it was
-    0.02 cm worse), which has no thighs' branch."""
+    file's thighs' branch only, and the thighs' outputs are the mean of the two. Better on
+    the validation sets (their mean 3.823 -> 3.813 cm) for 0.4 ms more a frame in the
+    pipeline, which the 5 ms budget after the detector cannot spare: off by default.
+    Ignored with ``orient_mirror``, and by a network file of one network (the
+    paper-feature one used without a floor, where it was 0.02 cm worse), which has no
+    thighs' branch."""
     orient_hold_frames: int = 2
     """An upper bone seen and then lost by the detector keeps its last visual direction as
     the orientation network's input for up to this many frames (egovip addition,
