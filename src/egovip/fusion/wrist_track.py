@@ -38,7 +38,10 @@ In a gap (the wrist not seen, its elbow not seen, at most ``max_gap`` frames, af
 along the forearm's IMU direction, and the network's upper arm is turned toward that elbow
 (the smallest rotation) by the share ``w = s_net^2 / (s_net^2 + s^2)``, ``s`` the filter's
 position std (at least what it measured of its own drift, below) and ``s_net`` =
-``net_std_m``: the longer the gap and the faster the arm, the less it counts.
+``net_std_m``: the longer the gap and the faster the arm, the less it counts. Where the
+cameras contradict the network and not the track (the network's wrist in a field of view
+near its edge, where nothing of the body would hide it, the track's outside every view;
+``edge_std_m``, session 24) ``s_net`` is ``edge_std_m`` instead.
 
 **Its own drift.** An open-loop copy of the track (a "shadow") runs for ``drift_horizon``
 frames from a seen frame and is then compared with the wrist seen; so is the track itself at
@@ -317,7 +320,7 @@ class WristTracker:
                 continue
             s2 = max(self._P[i][0], self.innov2[i] + self.drift2[i] * self._gap[i] ** 2)
             p = self._x[i][0]
-            s_net = cfg.net_std_m
+            s_net, edge = cfg.net_std_m, False
             U = out[i].tolist()
             d0 = [U[0][1], U[1][1], U[2][1]]
             if cfg.edge_std_m > 0 and in_view is not None:
@@ -326,7 +329,7 @@ class WristTracker:
                                 [p[k] - lever[k] for k in range(3)]])
                 inside, margin = in_view(pts)
                 if inside[0] and margin[0] < cfg.edge_band_deg and not inside[1]:
-                    s_net = cfg.edge_std_m
+                    s_net, edge = cfg.edge_std_m, True
             w = s_net ** 2 / (s_net ** 2 + s2)
             # the elbow l_f behind the wrist (p - lever) along the forearm, from the shoulder
             d_to = [p[k] - lever[k] - lf * d_f[k] - sh[i][k] for k in range(3)]
@@ -342,5 +345,5 @@ class WristTracker:
             self.sigma[i] = math.sqrt(s2)
             self.sensor_pos[i] = list(p)
             self.reach_m[i] = n - float(l_upper_arm[i])
-            self.edge[i] = s_net != cfg.net_std_m
+            self.edge[i] = edge
         return out
