@@ -1069,14 +1069,21 @@ class Reconstructor:
 
     def _in_view(self, frame):
         """``ArmOutOfView.in_view`` for this frame's camera poses (None without
-        ``WristTrackConfig.edge_std_m`` or a finite headset pose)."""
+        ``WristTrackConfig.edge_std_m`` or a finite headset pose). The poses are computed at
+        the first call only: most frames have no arm in a gap and make none."""
         if self._views is None:
             return None
         T = np.asarray(frame.T_world_head, float)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             return None
-        Ts = [T @ np.asarray(c.T_head_cam, float) for c in self._views.cameras]
-        return lambda P: self._views.in_view(Ts, P)
+        views, Ts = self._views, []
+
+        def in_view(P):
+            if not Ts:
+                Ts.extend(T @ np.asarray(c.T_head_cam, float) for c in views.cameras)
+            return views.in_view(Ts, P)
+
+        return in_view
 
     def _body_cues(self, frame: Frame, joints: np.ndarray, valid: np.ndarray) -> dict:
         """The orientation network's body cues of this frame (``OrientFeatureBuilder.step``):

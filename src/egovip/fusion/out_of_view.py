@@ -107,7 +107,7 @@ class ArmOutOfView:
         self.turn_deg = np.zeros(2)
 
     def in_view(self, T_world_cams: list[np.ndarray], P: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray]:
         """For points P (N, 3): in any field of view (N,) and the largest margin
         ``half_fov - angle`` in degrees over the cameras whose view holds the point (-inf
         where none does). ``FisheyeCamera.in_fov``, with the projection (the image bounds)
